@@ -65,8 +65,9 @@ def main() -> None:
         bad = int((rep.colliding() | (rep.min_inside < collisions.MIN_INSIDE)).sum())
         objs = sum(len(lay.objects) for lay in lays) / len(lays)
         st = stats[check]
-        extra = (f", {st.rejected / len(lays):.2f} objects re-sampled per layout, check {st.check_seconds:.2f} s"
-                 if check else "")  # fmt: skip
+        restarted = sum(lay.meta["attempts"] > 1 for lay in lays) / len(lays)
+        extra = (f", {st.rejected / len(lays):.2f} objects re-sampled per layout, {restarted:.1%} of layouts "
+                 f"restarted, check {st.check_seconds:.2f} s" if check else "")  # fmt: skip
         print(f"  {'checked  ' if check else 'unchecked'}: {len(lays) / best[check]:7.1f} layouts/s "
               f"({best[check]:.2f} s, {st.steps} decoding steps{extra}); {objs:.1f} objects per layout; "
               f"re-checked by evalkit.collisions: {bad / len(lays):.1%} break the rule")  # fmt: skip

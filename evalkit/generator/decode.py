@@ -470,6 +470,8 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
             slots.draws[s_] = np.uint64(after)
             continue
         slots.rejected[f] = slots.rejected[s_] + failures  # the fork takes the layout over
+        if st_ == int(slots.prefix_len[s_]):  # failures right after the prefix hold for restarts
+            slots.failed_first[f] |= slots.failed[s_]
         slots.draws[f] = np.uint64(after)
         slots.job[f] = slots.job[s_]
         slots.job[s_] = FREE
