@@ -287,11 +287,12 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
             break
         # the tail: stop computing for most finished slots, but keep some spare for speculative retries
         target = max(2 * n_active, _SPARE)
-        if queue >= len(jobs) and not chains and target < slots.n and n_active * 2 <= slots.n:
+        if queue >= len(jobs) and target < slots.n and n_active * 2 <= slots.n:
             spare = (~active).nonzero().squeeze(-1)[: target - n_active]
             keep = torch.cat([active.nonzero().squeeze(-1), spare]).sort().values
             slots.keep(keep)
             cache.keep(keep)
+            chains = _renumber(chains, keep)
             stats.compactions.append(len(keep))
             active = slots.job != FREE
         # --- one model step for every slot; slots out of phase feed too, but their output is unused
@@ -417,6 +418,13 @@ class _Chain:
 
 
 _SPARE = 64  # slots kept in the tail for speculative retries
+
+
+def _renumber(chains: dict[int, _Chain], keep: torch.Tensor) -> dict[int, _Chain]:
+    """The chains after keeping only the slots ``keep`` (sorted; it holds every busy slot)."""
+    new = {old: i for i, old in enumerate(keep.tolist())}
+    return {new[s_]: _Chain(ch.pos, [(kind, new[f] if f >= 0 else -1, c, after) for kind, f, c, after in ch.items])
+            for s_, ch in chains.items()}  # fmt: skip
 
 
 def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options: DecodeOptions,
