@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--rooms", type=int, default=50, help="validation floor plans")
     ap.add_argument("--n", type=int, default=20, help="variations per floor plan")
     ap.add_argument("--batch-size", type=int, default=256)
-    ap.add_argument("--repeats", type=int, default=2, help="runs of each; the faster counts")
+    ap.add_argument("--repeats", type=int, default=3, help="runs of each, alternating; the fastest counts")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
