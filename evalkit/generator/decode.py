@@ -30,6 +30,7 @@ decoder that recomputes the whole sequence for every token.
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -238,7 +239,10 @@ class _Slots:
         self.n = len(idx)
 
 
+@functools.cache
 def _allowed_tables() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Tokens allowed at value positions, at free category positions, and at category positions
+    when the condition fixes the doors and windows (built once; never modified)."""
     V = tk.VOCAB_SIZE
     values = torch.zeros(V, dtype=torch.bool)
     values[: tk.VALUE_BINS] = True
@@ -478,8 +482,7 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
             slots.draws[s_] = np.uint64(after)
             continue
         slots.rejected[f] = slots.rejected[s_] + failures  # the fork takes the layout over
-        if st_ == int(slots.prefix_len[s_]):  # failures right after the prefix hold for restarts
-            slots.failed_first[f] |= slots.failed[s_]
+        _keep_first_place_failures(slots, torch.tensor([f]), torch.tensor([st_]), slots.failed[s_ : s_ + 1])
         slots.draws[f] = np.uint64(after)
         slots.job[f] = slots.job[s_]
         slots.job[s_] = FREE
@@ -531,8 +534,8 @@ def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], opti
     next if the current one fails: drawn now, from the same counters in the same order, each
     leaving out the categories before it; the n-th candidates of all slots in one call."""
     free = (slots.job == FREE).nonzero().squeeze(-1).tolist()
-    retry = [(s_, p) for s_, p in retry if slots.fixed[s_] and int(slots.job[s_]) >= 0]
-    retry = [(s_, p) for s_, p in retry if int(slots.fails[s_]) + 1 <= options.max_attempts]
+    ok = slots.fixed & (slots.job >= 0) & (slots.fails < options.max_attempts)  # a real layout with attempts left
+    retry = [(s_, p) for s_, p in retry if ok[s_]]
     if not free or not retry:
         return
     _, _, cat_fixed = _allowed_tables()
@@ -603,8 +606,7 @@ def _after_failure(slots: _Slots, bad: torch.Tensor, start: torch.Tensor, option
     stats.rejected += len(bad)
     slots.rejected[bad] += 1
     slots.fails[bad] += 1
-    first = start == slots.prefix_len[bad]
-    slots.failed_first[bad[first]] |= slots.failed[bad[first]]
+    _keep_first_place_failures(slots, bad, start, slots.failed[bad])
     restart = slots.fails[bad] > options.max_attempts
     pos = start
     if restart.any():  # too many failures: restart after the prefix, or give up and keep what it has
@@ -625,6 +627,13 @@ def _after_failure(slots: _Slots, bad: torch.Tensor, start: torch.Tensor, option
     tok = _redraw(slots, bad, pos, logits, options)
     fresh = (pos % tk.ROW == 0) & (tok != tk.STOP)
     return list(zip(bad[fresh].tolist(), pos[fresh].tolist(), strict=True))
+
+
+def _keep_first_place_failures(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, failed: torch.Tensor) -> None:
+    """The place right after the prefix looks the same in every attempt: categories ``failed``
+    there (R, V) stay known to the slots ``idx`` across restarts."""
+    first = start == slots.prefix_len[idx]
+    slots.failed_first[idx[first]] |= failed[first]
 
 
 def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.Tensor,
