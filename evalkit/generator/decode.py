@@ -10,15 +10,12 @@ slot that rolled back waits a step. So every slot finishes its objects at the sa
 intersection check runs as one batched call every sixth step instead of at every step.
 A finished slot takes the next layout from the queue (continuous batching).
 
-Each category is tried at most once at a place. With arg-max attributes an object is a function
-of its category and the tokens before it, so a category that failed at a place would fail there
-again: the next draw leaves it out of the nucleus, as it leaves out a door or window the condition
-fixes, and when every category of the nucleus has failed there the layout ends. So a full room
-ends its layout instead of spending its attempts on known failures and restarting. When spare
-slots exist (at the end, when the queue is empty), a failing slot's next candidates — the
-categories its stream would draw after each further failure — decode side by side in copies of
-the slot, and the first one in draw order that passes wins, with the stream's counter set as if
-they had been tried in turn.
+Two things make re-sampling cheap without changing what it gives. With arg-max attributes an
+object is a function of its category and the tokens before it, so a category that already failed
+at a place fails again: it is counted without being decoded. And when spare slots exist (at the
+end, when the queue is empty), a failing slot's next candidates — the categories its stream would
+draw after each further failure — decode side by side in copies of the slot, and the first one in
+draw order that passes wins, with the stream's counter set as if they had been tried in turn.
 
 Each layout draws from its own counter-based random stream, keyed by (seed, condition, variation):
 what a layout becomes does not depend on the other layouts of the batch, the batch size or the
@@ -107,6 +104,7 @@ class DecodeStats:
     rejected: int = 0
     seconds: float = 0.0
     check_seconds: float = 0.0
+    known_repeats: int = 0  # rejections of a category that had already failed at that place (not decoded)
     forks: int = 0  # speculative retries decoded in spare slots
     compactions: list[int] = field(default_factory=list)
     busy: list[int] = field(default_factory=list)  # slots in use at each step
@@ -133,32 +131,22 @@ def uniform(keys: np.ndarray, counters: np.ndarray) -> np.ndarray:
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
 
 
-def nucleus(logits: torch.Tensor, allowed: torch.Tensor, top_p: float, u: torch.Tensor,
-            failed: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+def nucleus(logits: torch.Tensor, allowed: torch.Tensor, top_p: float, u: torch.Tensor) -> torch.Tensor:
     """Nucleus sampling by inverse CDF with given uniforms.
 
     The nucleus is taken on the full distribution (the smallest set of most likely tokens holding
     ``top_p`` of the mass); tokens not ``allowed`` are then dropped from it, which is what
     re-sampling a forbidden token until an allowed one comes amounts to. Where the nucleus holds
-    no allowed token, the most likely allowed token is taken. Tokens that ``failed`` (categories
-    that failed the check at this place) are dropped too, but where they were all that was left
-    of the nucleus, the stop token is taken: nothing the model finds likely fits any more.
-    logits, allowed, failed : (R, V) — u : (R,) float64 in [0, 1) — returns (R,) long
+    no allowed token, the most likely allowed token is taken.
+    logits, allowed : (R, V) — u : (R,) float64 in [0, 1) — returns (R,) long
     """
     probs = torch.softmax(logits.double(), dim=-1)
     sp, order = probs.sort(dim=-1, descending=True, stable=True)
     keep = ((sp.cumsum(-1) - sp) < top_p) & allowed.gather(-1, order)
-    exhausted = torch.zeros(len(keep), dtype=torch.bool)
-    if failed is not None:
-        left = keep & ~failed.gather(-1, order)
-        exhausted = keep.any(-1) & ~left.any(-1)
-        keep, allowed = left, allowed & ~failed
-    empty = ~keep.any(-1) & ~exhausted
+    empty = ~keep.any(-1)
     if empty.any():
         best = torch.where(allowed, probs, torch.full_like(probs, -1.0)).argmax(-1)
         keep[empty] = order[empty] == best[empty].unsqueeze(-1)
-    if exhausted.any():
-        keep[exhausted] = order[exhausted] == tk.STOP
     w = torch.where(keep, sp, torch.zeros_like(sp))
     c = w.cumsum(-1)
     target = u.to(c.dtype) * c[:, -1]
@@ -415,7 +403,7 @@ def _room_from_row(slots: _Slots, idx: torch.Tensor, lo: torch.Tensor, span: tor
 class _Chain:
     """Speculative retries of one slot's object: the candidates its random stream would give next,
     in draw order, each ``(kind, fork slot or -1, category, draw counter after it)`` with kind
-    ``cand`` (decoded in a fork) or ``stop``."""
+    ``cand`` (decoded in a fork), ``known`` (a category that already failed here) or ``stop``."""
 
     pos: int
     items: list[tuple[str, int, int, int]]
@@ -531,65 +519,58 @@ def _accept(slots: _Slots, ok: torch.Tensor, box: torch.Tensor, cat: torch.Tenso
 def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], options: DecodeOptions,
                chains: dict[int, _Chain]) -> None:  # fmt: skip
     """Give slots that are retrying an object forks for the candidates their streams would draw
-    next if the current one fails: drawn now, from the same counters in the same order, each
-    leaving out the categories before it; the n-th candidates of all slots in one call."""
+    next if the current one fails (drawn now, from the same counters, in the same order)."""
     free = (slots.job == FREE).nonzero().squeeze(-1).tolist()
-    ok = slots.fixed & (slots.job >= 0) & (slots.fails < options.max_attempts)  # a real layout with attempts left
-    retry = [(s_, p) for s_, p in retry if ok[s_]]
+    retry = [(s_, p) for s_, p in retry if slots.fixed[s_] and int(slots.job[s_]) >= 0]
     if not free or not retry:
         return
     _, _, cat_fixed = _allowed_tables()
     per = max(1, len(free) // len(retry))
-    src = torch.tensor([s_ for s_, _ in retry])
-    pos = torch.tensor([p for _, p in retry])
-    budget = np.full(len(retry), per)
-    budget[-1] += max(0, len(free) - per * len(retry))
-    assumed = slots.fails[src].numpy() + 1  # if the current candidates fail
-    left_out = slots.failed[src].clone()
-    left_out[torch.arange(len(retry)), slots.seq[src, pos]] = True
-    counter = slots.draws[src.numpy()].copy()
-    items: list[list[tuple[str, int, int, int]]] = [[] for _ in retry]
-    live = np.ones(len(retry), dtype=bool)
-    pairs: list[tuple[int, int, int, int, int]] = []  # (source slot, fork slot, position, category, counter)
-    while free and live.any():
-        r = np.nonzero(live)[0]
-        rt = torch.from_numpy(r)
-        u = torch.from_numpy(uniform(slots.keys[src.numpy()[r]], counter[r]))
-        cand = nucleus(slots.cat_logits[src[rt]], cat_fixed.expand(len(r), -1), options.top_p, u, left_out[rt]).tolist()
-        counter[r] += np.uint64(1)
-        for i, c in zip(r.tolist(), cand, strict=True):
+    for n, (s_, pos) in enumerate(retry):
+        budget = min(per, len(free)) if n < len(retry) - 1 else len(free)
+        assumed = int(slots.fails[s_]) + 1  # if the current candidate fails
+        if budget <= 0 or assumed > options.max_attempts:
+            continue
+        k = options.max_attempts + 1 - assumed  # draws before the failures would force a restart
+        counters = np.uint64(int(slots.draws[s_])) + np.arange(k, dtype=np.uint64)
+        u = torch.from_numpy(uniform(np.full(k, slots.keys[s_], dtype=np.uint64), counters))
+        cand = nucleus(slots.cat_logits[s_].expand(k, -1), cat_fixed.expand(k, -1), options.top_p, u).tolist()
+        seen = set(slots.failed[s_].nonzero().squeeze(-1).tolist()) | {int(slots.seq[s_, pos])}
+        items: list[tuple[str, int, int, int]] = []
+        for j, c in enumerate(cand):
+            after = int(counters[j]) + 1
             if c == tk.STOP:
-                items[i].append(("stop", -1, c, int(counter[i])))
-                live[i] = False
-                continue
-            if not free:
-                live[i] = False
-                continue
-            f = free.pop(0)
-            pairs.append((int(src[i]), f, int(pos[i]), c, int(counter[i])))
-            items[i].append(("cand", f, c, int(counter[i])))
-            left_out[i, c] = True
-            budget[i] -= 1
-            assumed[i] += 1
-            live[i] = budget[i] > 0 and assumed[i] <= options.max_attempts
-    if pairs:
-        s_idx, f_idx, p_idx, c_idx, n_idx = (torch.tensor(col) for col in zip(*pairs, strict=True))
-        _copy_slots(slots, cache, s_idx, f_idx)
-        slots.seq[f_idx, p_idx] = c_idx
-        slots.length[f_idx] = p_idx + 1
-        slots.job[f_idx] = FORK
-        slots.draws[f_idx.numpy()] = n_idx.numpy().astype(np.uint64)
-    for i, (s_, p) in enumerate(retry):
-        if items[i]:
-            chains[s_] = _Chain(p, items[i])
+                items.append(("stop", -1, c, after))
+                break
+            if c in seen:
+                items.append(("known", -1, c, after))
+            else:
+                if budget == 0:
+                    break
+                f = free.pop(0)
+                budget -= 1
+                _copy_slot(slots, cache, s_, f)
+                slots.seq[f, pos] = c
+                slots.length[f] = pos + 1
+                slots.job[f] = FORK
+                slots.draws[f] = np.uint64(after)
+                items.append(("cand", f, c, after))
+                seen.add(c)
+            assumed += 1
+            if assumed > options.max_attempts:
+                break
+        while items and items[-1][0] == "known":  # nothing decoded after them: leave them to the slot
+            items.pop()
+        if any(kind != "known" for kind, *_ in items):
+            chains[s_] = _Chain(pos, items)
+        if not free:
+            break
 
 
-def _copy_slots(slots: _Slots, cache: KVCache, src: torch.Tensor, dst: torch.Tensor) -> None:
+def _copy_slot(slots: _Slots, cache: KVCache, src: int, dst: int) -> None:
     for val in vars(slots).values():
-        if isinstance(val, torch.Tensor) and val.ndim and len(val) == slots.n:
+        if isinstance(val, (torch.Tensor, np.ndarray)) and val.ndim and len(val) == slots.n:
             val[dst] = val[src]
-        elif isinstance(val, np.ndarray) and val.ndim and len(val) == slots.n:
-            val[dst.numpy()] = val[src.numpy()]
     cache.k[:, dst] = cache.k[:, src]
     cache.v[:, dst] = cache.v[:, src]
 
@@ -598,35 +579,42 @@ def _after_failure(slots: _Slots, bad: torch.Tensor, start: torch.Tensor, option
                    stats: DecodeStats) -> list[tuple[int, int]]:  # fmt: skip
     """Roll back failed objects (or restart their layouts) and draw their next category.
 
-    The categories that failed at a place (``slots.failed``, the new one included) are left out of
-    the draw there (see the module's docstring). The place right after the prefix looks the same
-    in every attempt, so failures there stay known across restarts. Returns the slots now decoding
-    a fresh candidate object, with its position.
+    With arg-max attributes, an object is a function of its category and the tokens before it, so
+    drawing a category that already failed at this place repeats a known failure: it is counted
+    as one without decoding it again (what decoding it would give, at no cost). The place right
+    after the prefix looks the same in every attempt, so failures there stay known across restarts.
     """
-    stats.rejected += len(bad)
-    slots.rejected[bad] += 1
-    slots.fails[bad] += 1
-    _keep_first_place_failures(slots, bad, start, slots.failed[bad])
-    restart = slots.fails[bad] > options.max_attempts
-    pos = start
-    if restart.any():  # too many failures: restart after the prefix, or give up and keep what it has
-        r = bad[restart]
-        slots.restarts[r] += 1
-        slots.fails[r] = 0
-        slots.failed[r] = slots.failed_first[r]
-        slots.count[r] = slots.n_fixed_furniture[r]
-        done = restart & (slots.restarts[bad] > options.max_restarts)
-        slots.seq[bad[done], start[done]] = tk.STOP
-        slots.length[bad[done]] = start[done] + 1
-        pos = torch.where(restart, slots.prefix_len[bad], start)
-        live = ~done
-        bad, pos, restart = bad[live], pos[live], restart[live]
-        if not len(bad):
-            return []
-    logits = torch.where(restart.unsqueeze(1), slots.prefix_logits[bad], slots.cat_logits[bad])
-    tok = _redraw(slots, bad, pos, logits, options)
-    fresh = (pos % tk.ROW == 0) & (tok != tk.STOP)
-    return list(zip(bad[fresh].tolist(), pos[fresh].tolist(), strict=True))
+    known_repeat = options.attributes == "argmax"
+    retry: list[tuple[int, int]] = []  # slots now decoding a fresh candidate object: (slot, position)
+    while len(bad):
+        stats.rejected += len(bad)
+        slots.rejected[bad] += 1
+        slots.fails[bad] += 1
+        _keep_first_place_failures(slots, bad, start, slots.failed[bad])
+        restart = slots.fails[bad] > options.max_attempts
+        pos = start
+        if restart.any():  # too many failures: restart after the prefix, or give up and keep what it has
+            r = bad[restart]
+            slots.restarts[r] += 1
+            slots.fails[r] = 0
+            slots.failed[r] = slots.failed_first[r]
+            slots.count[r] = slots.n_fixed_furniture[r]
+            done = restart & (slots.restarts[bad] > options.max_restarts)
+            slots.seq[bad[done], start[done]] = tk.STOP
+            slots.length[bad[done]] = start[done] + 1
+            pos = torch.where(restart, slots.prefix_len[bad], start)
+            live = ~done
+            bad, pos, restart = bad[live], pos[live], restart[live]
+            if not len(bad):
+                return retry
+        logits = torch.where(restart.unsqueeze(1), slots.prefix_logits[bad], slots.cat_logits[bad])
+        tok = _redraw(slots, bad, pos, logits, options)
+        fresh = (pos % tk.ROW == 0) & (tok != tk.STOP)
+        repeat = fresh & slots.failed[bad, tok] if known_repeat else torch.zeros_like(fresh)
+        retry.extend(zip(bad[fresh & ~repeat].tolist(), pos[fresh & ~repeat].tolist(), strict=True))
+        stats.known_repeats += int(repeat.sum())
+        bad, start = bad[repeat], pos[repeat]
+    return retry
 
 
 def _keep_first_place_failures(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, failed: torch.Tensor) -> None:
@@ -644,8 +632,7 @@ def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.T
     is_cat = pos % tk.ROW == 0
     allowed = torch.where(is_cat.unsqueeze(1), torch.where(slots.fixed[idx].unsqueeze(1), cat_fixed, cat_free),
                           values_ok)  # fmt: skip
-    failed = slots.failed[idx] & is_cat.unsqueeze(1) if options.attributes == "argmax" else None
-    tok = nucleus(logits, allowed, options.top_p, _draw(slots, idx), failed)
+    tok = nucleus(logits, allowed, options.top_p, _draw(slots, idx))
     tok = torch.where(is_cat & (pos >= tk.SEQ_LEN - 1), torch.full_like(tok, tk.STOP), tok)
     slots.cat_logits[idx[is_cat]] = logits[is_cat]  # after a restart: the first object's distribution
     slots.seq[idx, pos] = tok

@@ -45,46 +45,6 @@ def test_nucleus_sampling_keeps_the_nucleus_and_drops_forbidden_tokens():
     assert dc.nucleus(probs.log().expand(50, 4), torch.ones(50, 4, dtype=torch.bool), 1e-6, u[:50]).eq(0).all()
 
 
-def test_categories_that_failed_leave_the_nucleus_and_a_spent_nucleus_stops_the_layout():
-    V = tk.VOCAB_SIZE
-    cat = [CATEGORY_ID[c] for c in ("bed", "wardrobe_cabinet", "desk", "chair")]
-    logits = torch.full((V,), -30.0)
-    logits[cat] = torch.tensor([0.5, 0.3, 0.15, 0.04]).log()
-    logits[tk.STOP] = math.log(0.01)  # outside the 0.9 nucleus {bed, wardrobe, desk}
-    u = torch.from_numpy(dc.uniform(np.full(3000, 9, dtype=np.uint64), np.arange(3000, dtype=np.uint64)))
-    allowed = torch.ones(3000, V, dtype=torch.bool)
-    failed = torch.zeros(3000, V, dtype=torch.bool)
-    failed[:, cat[0]] = True  # the bed failed here: the rest of the nucleus, renormalised
-    freq = torch.bincount(dc.nucleus(logits.expand(3000, V), allowed, 0.9, u, failed), minlength=V).double() / 3000
-    assert freq[cat[0]] == 0 and freq[cat[3]] == 0 and freq[tk.STOP] == 0
-    assert freq[cat[1]] == pytest.approx(0.3 / 0.45, abs=0.03)
-    failed[:, cat[1:3]] = True  # every category of the nucleus failed: the layout ends ...
-    assert dc.nucleus(logits.expand(3000, V), allowed, 0.9, u, failed).eq(tk.STOP).all()
-    # ... but a nucleus of forbidden tokens only still gives the likeliest allowed token
-    allowed[:, cat[:3]] = False
-    none_failed = torch.zeros(5, V, dtype=torch.bool)
-    assert dc.nucleus(logits.expand(5, V), allowed[:5], 0.9, u[:5], none_failed).eq(cat[3]).all()
-
-
-def test_a_full_room_ends_its_layout_and_no_category_is_tried_twice_at_a_place():
-    """The test model proposes beds and wardrobes: once both failed at a place, the layout ends
-    there instead of re-drawing them until it restarts. The engine gives what the naive decoder
-    gives, so what the naive decoder tried is what the engine tried."""
-    model = _model()
-    bounds = tk.Bounds((-3.0, -3.0, 0.1, 0.05), (3.0, 3.0, 6.0, 6.0))
-    tried: list[tuple[int, tuple[int, ...], int]] = []  # (job key, tokens before the object, category)
-    jobs = _jobs(bounds, model, n=4)
-    opt = dc.DecodeOptions(max_attempts=20, max_restarts=1, slots=2)
-    results = dc.decode(model, bounds, jobs, opt)
-    for job, res in zip(jobs, results, strict=True):
-        seq, rejected, restarts = naive(model, bounds, job, opt, tried)
-        assert res.tokens.tolist() == seq and restarts == 0 and res.attempts == 1
-    assert sum(r.rejected for r in results) > 0
-    places = [(key, before) for key, before, _ in tried]
-    assert len(set(tried)) == len(tried)  # each (place, category) decoded once
-    assert len(set(places)) < len(places)  # some places saw more than one category
-
-
 def test_the_new_object_check_agrees_with_the_collision_rule():
     rng = np.random.default_rng(0)
     layouts = synthetic.generate("bedroom", 60, split="val", seed=2)
@@ -157,7 +117,7 @@ def _jobs(bounds, model, n=4):
     return jobs
 
 
-def naive(model, bounds, job, opt, tried=None):
+def naive(model, bounds, job, opt):
     """One layout, the whole sequence recomputed for every token; the engine's rules spelled out."""
     values, cat_free, cat_fixed = dc._allowed_tables()
     lo, span = bounds.ranges()
@@ -165,19 +125,16 @@ def naive(model, bounds, job, opt, tried=None):
     seq, P = job.prefix.tolist(), len(job.prefix)
     draws, fails, restarts, rejected = 0, 0, 0, 0
     boxes, cats = [], []
-    failed, failed_first = set(), set()  # categories that failed at this place / right after the prefix
 
     def logits_now():
         with torch.no_grad():
             return model(torch.tensor([seq]), room=room)[0, -1].float()
 
-    def draw(lg, allowed, left_out=()):
+    def draw(lg, allowed):
         nonlocal draws
-        failed = torch.zeros_like(allowed)
-        failed[list(left_out)] = True
         u = torch.from_numpy(dc.uniform(np.array([job.key], dtype=np.uint64), np.array([draws], dtype=np.uint64)))
         draws += 1
-        return int(dc.nucleus(lg.unsqueeze(0), allowed.unsqueeze(0), opt.top_p, u, failed.unsqueeze(0)))
+        return int(dc.nucleus(lg.unsqueeze(0), allowed.unsqueeze(0), opt.top_p, u))
 
     while True:
         q = len(seq)
@@ -198,8 +155,6 @@ def naive(model, bounds, job, opt, tried=None):
         seq.append(tok)
         if not (furniture and q % 6 == 5):
             continue
-        if tried is not None:
-            tried.append((job.key, tuple(seq[: q - 5]), row_cat))
         v = lo + torch.tensor(seq[q - 4 : q + 1]).double() / 255 * span
         box = torch.tensor(
             [[v[1] + job.centre[0], v[2] + job.centre[1], v[3], v[4], v[0]]], dtype=torch.float64
@@ -215,14 +170,10 @@ def naive(model, bounds, job, opt, tried=None):
             boxes.append(box[0])
             cats.append(row_cat)
             fails = 0
-            failed = set()
             continue
         rejected += 1
         fails += 1
         start = q - 5
-        failed.add(row_cat)
-        if start == P:
-            failed_first |= failed
         if fails > opt.max_attempts:
             restarts += 1
             fails = 0
@@ -231,11 +182,10 @@ def naive(model, bounds, job, opt, tried=None):
             boxes, cats = [], []
             seq = seq[:P]
             cat_logits = prefix_logits
-            failed = set(failed_first)
-            tok = draw(prefix_logits, cat_fixed, failed)
+            tok = draw(prefix_logits, cat_fixed)
         else:
             seq = seq[:start]
-            tok = draw(cat_logits, cat_fixed, failed)
+            tok = draw(cat_logits, cat_fixed)
         seq.append(tok)
         if tok == tk.STOP:
             return seq, rejected, restarts
@@ -252,7 +202,7 @@ def test_the_batched_engine_decodes_exactly_what_a_naive_decoder_does(floor_plan
     jobs = _jobs(bounds, model, n=4)
     stats = dc.DecodeStats()
     results = dc.decode(model, bounds, jobs, opt, stats)
-    assert stats.rejected > 0 and stats.checks > 0  # roll-backs happened
+    assert stats.rejected > 0 and stats.checks > 0 and stats.known_repeats > 0  # roll-backs happened
     assert stats.forks > 0 if slots > len(jobs) else True
     for job, res in zip(jobs, results, strict=True):
         seq, rejected, restarts = naive(model, bounds, job, opt)
