@@ -7,9 +7,8 @@ generated. Unconditional: the room, its openings and its furniture are all gener
 roll-back); each (condition, variation) has its own random stream derived from the seed.
 
 With the check on, an object that breaks the intersection rule (or lies less than 80 % inside the
-room) is rolled back and its category drawn again, leaving out the categories that already failed
-at that place: with arg-max attributes they would fail again. When every category of the nucleus
-has failed there, the layout ends; after ``max_attempts`` failures of one object it restarts.
+room) is rolled back and its category drawn again from the same nucleus; after ``max_attempts``
+failures of one object the layout restarts (shared/FORMATS.md §1).
 """
 
 from __future__ import annotations
