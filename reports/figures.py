@@ -108,7 +108,7 @@ def geometry_chart(table: pd.DataFrame, out_dir: Path) -> dict[str, str]:
     ax.set_xticks(x, table["source"], rotation=20, ha="right", fontsize=8)
     ax.set_ylim(0, 1)
     ax.set_ylabel("share of layouts")
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncols=2, frameon=False)  # above the bars
     ax.grid(axis="y", alpha=0.3)
     return _save(fig, out_dir, "geometry_by_source")
 
