@@ -66,8 +66,9 @@ def main() -> None:
         objs = sum(len(lay.objects) for lay in lays) / len(lays)
         st = stats[check]
         restarted = sum(lay.meta["attempts"] > 1 for lay in lays) / len(lays)
-        extra = (f", {st.rejected / len(lays):.2f} objects re-sampled per layout, {restarted:.1%} of layouts "
-                 f"restarted, check {st.check_seconds:.2f} s" if check else "")  # fmt: skip
+        rejected = sum(lay.meta["rejected"] for lay in lays) / len(lays)
+        extra = (f", {rejected:.2f} objects re-sampled per layout, {restarted:.1%} of layouts restarted, "
+                 f"{st.ahead} attempts decoded ahead, check {st.check_seconds:.2f} s" if check else "")  # fmt: skip
         print(f"  {'checked  ' if check else 'unchecked'}: {len(lays) / best[check]:7.1f} layouts/s "
               f"({best[check]:.2f} s, {st.steps} decoding steps{extra}); {objs:.1f} objects per layout; "
               f"re-checked by evalkit.collisions: {bad / len(lays):.1%} break the rule")  # fmt: skip

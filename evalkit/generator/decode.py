@@ -16,8 +16,11 @@ at a place fails again: it is counted without being decoded. And when spare slot
 end, when the queue is empty), a failing slot's next candidates — the categories its stream would
 draw after each further failure — decode side by side in copies of the slot, and the first one in
 draw order that passes wins, with the stream's counter set as if they had been tried in turn.
+Likewise a layout that restarted decodes its next attempt in a spare slot while the current one
+runs: the first attempt in order that does not restart is the layout, as if they had run in turn.
 
-Each layout draws from its own counter-based random stream, keyed by (seed, condition, variation):
+Each layout draws from its own counter-based random streams, keyed by (seed, condition, variation)
+and, after a restart, by the attempt (so attempts can be decoded side by side):
 what a layout becomes does not depend on the other layouts of the batch, the batch size or the
 number of workers (up to float rounding in the model's matrix products, which would flip a sample
 only at an exact tie; for the shipped models the logits are bit-identical across batch sizes and
@@ -28,6 +31,7 @@ decoder that recomputes the whole sequence for every token.
 from __future__ import annotations
 
 import functools
+import hashlib
 import time
 from dataclasses import dataclass, field
 
@@ -99,6 +103,9 @@ class JobResult:
 
 @dataclass
 class DecodeStats:
+    """Work done by one :func:`decode` call (``rejected`` counts the rejections of every attempt
+    decoded, cancelled ones too; a layout's own count is its :class:`JobResult`'s)."""
+
     steps: int = 0
     checks: int = 0
     rejected: int = 0
@@ -106,6 +113,8 @@ class DecodeStats:
     check_seconds: float = 0.0
     known_repeats: int = 0  # rejections of a category that had already failed at that place (not decoded)
     forks: int = 0  # speculative retries decoded in spare slots
+    ahead: int = 0  # attempts started in spare slots before the attempt before them had restarted
+    cancelled: int = 0  # ... and slots dropped because an earlier attempt made the layout
     compactions: list[int] = field(default_factory=list)
     busy: list[int] = field(default_factory=list)  # slots in use at each step
 
@@ -121,14 +130,27 @@ class DecodeStats:
 _M1, _M2, _GOLD = np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB), np.uint64(0x9E3779B97F4A7C15)
 
 
+def _mix(z: np.ndarray) -> np.ndarray:
+    with np.errstate(over="ignore"):
+        z = (z ^ (z >> np.uint64(30))) * _M1
+        z = (z ^ (z >> np.uint64(27))) * _M2
+        return z ^ (z >> np.uint64(31))
+
+
 def uniform(keys: np.ndarray, counters: np.ndarray) -> np.ndarray:
     """Uniform floats in [0, 1) from uint64 ``keys`` and ``counters`` (same shape)."""
     with np.errstate(over="ignore"):
-        z = keys.astype(np.uint64) + (counters.astype(np.uint64) + np.uint64(1)) * _GOLD
-        z = (z ^ (z >> np.uint64(30))) * _M1
-        z = (z ^ (z >> np.uint64(27))) * _M2
-        z = z ^ (z >> np.uint64(31))
+        z = _mix(keys.astype(np.uint64) + (counters.astype(np.uint64) + np.uint64(1)) * _GOLD)
     return (z >> np.uint64(11)).astype(np.float64) * (1.0 / (1 << 53))
+
+
+def attempt_keys(keys: np.ndarray, attempts: np.ndarray) -> np.ndarray:
+    """The random stream of each layout's attempt: the first uses the layout's own key, each
+    restart a key of its own (uint64 arrays of the same shape)."""
+    keys, attempts = keys.astype(np.uint64), attempts.astype(np.uint64)
+    with np.errstate(over="ignore"):
+        mixed = _mix(_mix(keys ^ _M2) + attempts * _GOLD)
+    return np.where(attempts == 0, keys, mixed)
 
 
 def nucleus(logits: torch.Tensor, allowed: torch.Tensor, top_p: float, u: torch.Tensor) -> torch.Tensor:
@@ -201,19 +223,21 @@ class _Slots:
         self.cat_logits = torch.zeros(n, V)
         self.prefix_logits = torch.zeros(n, V)
         self.fails = torch.zeros(n, dtype=torch.long)
-        self.restarts = torch.zeros(n, dtype=torch.long)
-        self.rejected = torch.zeros(n, dtype=torch.long)
+        self.attempt = torch.zeros(n, dtype=torch.long)  # 0 for the first attempt, 1 after one restart, ...
+        self.gave_up = torch.zeros(n, dtype=torch.bool)
+        self.rejected = torch.zeros(n, dtype=torch.long)  # in the slot's attempt
         self.fixed = torch.ones(n, dtype=torch.bool)
         self.boxes = torch.zeros(n, _MAX_FURNITURE, 5)
         self.cats = torch.zeros(n, _MAX_FURNITURE, dtype=torch.long)
         self.count = torch.zeros(n, dtype=torch.long)
         self.n_fixed_furniture = torch.zeros(n, dtype=torch.long)
-        self.failed = torch.zeros(n, V, dtype=torch.bool)  # categories that failed at the current object
-        self.failed_first = torch.zeros(n, V, dtype=torch.bool)  # ... as the first object after the prefix
+        self.failed = torch.zeros(n, V, dtype=torch.bool)  # categories known to fail at the current object
+        self.group = torch.zeros(n, dtype=torch.long)  # jobs of one group decode the same sequences alike
         self.vertices = torch.zeros(n, v_max, 2)
         self.centre = torch.zeros(n, 2, dtype=torch.float64)
         self.room = torch.zeros(n, 5, C) if model.cfg.floor_plan else None
-        self.keys = np.zeros(n, dtype=np.uint64)
+        self.job_key = np.zeros(n, dtype=np.uint64)
+        self.keys = np.zeros(n, dtype=np.uint64)  # the attempt's stream
         self.draws = np.zeros(n, dtype=np.uint64)
         self.started = np.zeros(n)
         self.steps = np.zeros(n, dtype=np.int64)
@@ -262,8 +286,9 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
     lo, span = bounds.ranges()
     queue = 0  # next job to assign
     step = 0
-    chains: dict[int, _Chain] = {}  # parent slot -> its speculative retries
     furniture_argmax = options.attributes == "argmax"
+    book = _Book(results, len(jobs), stats, furniture_argmax and options.intersection_check)
+    groups = _groups(jobs)
     while True:
         phase = step % tk.ROW
         # --- assign waiting jobs to free slots
@@ -272,7 +297,7 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
             take = free[: len(jobs) - queue]
             new_jobs = list(range(queue, queue + len(take)))
             queue += len(take)
-            _assign(slots, take, [jobs[i] for i in new_jobs], new_jobs, model)
+            _assign(slots, take, [jobs[i] for i in new_jobs], new_jobs, [groups[i] for i in new_jobs], model)
         active = slots.job != FREE
         n_active = int(active.sum())
         if not n_active:
@@ -284,9 +309,14 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
             keep = torch.cat([active.nonzero().squeeze(-1), spare]).sort().values
             slots.keep(keep)
             cache.keep(keep)
-            chains = _renumber(chains, keep)
+            book.chains = _renumber(book.chains, keep)
             stats.compactions.append(len(keep))
             active = slots.job != FREE
+        # the tail: layouts that restarted decode their next attempt in a spare slot meanwhile
+        ahead = queue >= len(jobs) and options.intersection_check and bool(slots.attempt.max() > 0)
+        if ahead and _start_ahead(slots, cache, book, options, stats):
+            active = slots.job != FREE
+            n_active = int(active.sum())
         # --- one model step for every slot; slots out of phase feed too, but their output is unused
         pos = (slots.length - 1).clamp_min(0)
         tokens = slots.seq.gather(1, pos.unsqueeze(1)).squeeze(1)
@@ -325,6 +355,14 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
         slots.seq[a, q] = tok
         slots.length[a] = q + 1
         slots.steps[a.numpy()] += 1
+        if book.memo:  # a category known to fail here (in this or another attempt or variation) is not decoded
+            first = at_prefix & is_cat
+            if first.any():
+                slots.failed[a[first]] = book.known_at(slots, a[first], q[first])
+            hit = is_cat & (tok != tk.STOP) & slots.failed[a, tok.clamp(max=tk.VOCAB_SIZE - 1)]
+            if hit.any():
+                stats.known_repeats += int(hit.sum())
+                _after_failure(slots, a[hit], q[hit], options, stats, book)
         # an unconditional layout's floor plan is its generated room row
         room_done = (q == tk.ROW - 1) & (slots.prefix_len[a] < tk.ROW)
         if room_done.any():
@@ -332,17 +370,18 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
         # --- the intersection check, for slots that just completed a furniture object
         done_obj = furn_attr & (q % tk.ROW == tk.ROW - 1)
         if done_obj.any():
-            _accept_or_reject(slots, cache, a[done_obj], options, lo, span, stats, chains, queue >= len(jobs))
+            _accept_or_reject(slots, cache, a[done_obj], options, lo, span, stats, book, queue >= len(jobs))
         # --- finished layouts
         fin = (slots.job >= 0) & (slots.length > 0)  # forks never finish: they win or are dropped
         last = slots.seq.gather(1, (slots.length - 1).clamp_min(0).unsqueeze(1)).squeeze(1)
         fin &= last == tk.STOP
         for s in fin.nonzero().squeeze(-1).tolist():
-            j = int(slots.job[s])
-            results[j] = JobResult(slots.seq[s, : slots.length[s]].clone(), int(slots.restarts[s]) + 1,
-                                   int(slots.rejected[s]), bool(slots.restarts[s] > options.max_restarts),
-                                   time.perf_counter() - slots.started[s], int(slots.steps[s]))  # fmt: skip
+            j, attempt = int(slots.job[s]), int(slots.attempt[s])
+            res = JobResult(slots.seq[s, : slots.length[s]].clone(), attempt + 1, int(slots.rejected[s]),
+                            bool(slots.gave_up[s]), time.perf_counter() - slots.started[s],
+                            int(slots.steps[s]))  # fmt: skip
             slots.job[s] = FREE
+            book.finished(slots, j, attempt, res)
     stats.seconds += time.perf_counter() - t_start
     return results  # type: ignore[return-value]
 
@@ -354,9 +393,24 @@ def _draw(slots: _Slots, idx: torch.Tensor) -> torch.Tensor:
     return torch.from_numpy(u)
 
 
-def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int], model: LayoutTransformer) -> None:
+def _groups(jobs: list[Job]) -> list[int]:
+    """Jobs that differ only in their random stream (the variations of one condition) share a
+    group: the same tokens give them the same model outputs and the same check."""
+    ids: dict[bytes, int] = {}
+    out = []
+    for job in jobs:
+        h = hashlib.blake2b(digest_size=16)
+        for part in (job.prefix, job.vertices, job.mask, job.fixed_boxes, job.fixed_cats):
+            h.update(b"-" if part is None else part.detach().contiguous().numpy().tobytes() + b"|")
+        h.update(repr((job.centre, job.fixed_openings)).encode())
+        out.append(ids.setdefault(h.digest(), len(ids)))
+    return out
+
+
+def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int], groups: list[int],
+            model: LayoutTransformer) -> None:  # fmt: skip
     now = time.perf_counter()
-    for s, job, jid in zip(where.tolist(), jobs, ids, strict=True):
+    for s, job, jid, group in zip(where.tolist(), jobs, ids, groups, strict=True):
         n = len(job.prefix)
         slots.job[s] = jid
         slots.prefix[s] = tk.STOP
@@ -365,10 +419,11 @@ def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int],
         slots.seq[s] = tk.STOP
         slots.seq[s, 0] = job.prefix[0]
         slots.length[s] = 1
-        for t in (slots.fails, slots.restarts, slots.rejected, slots.count):
+        for t in (slots.fails, slots.attempt, slots.rejected, slots.count):
             t[s] = 0
+        slots.gave_up[s] = False
         slots.failed[s] = False
-        slots.failed_first[s] = False
+        slots.group[s] = group
         if job.fixed_boxes is not None and len(job.fixed_boxes):
             k = len(job.fixed_boxes)
             slots.boxes[s, :k] = job.fixed_boxes
@@ -380,7 +435,7 @@ def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int],
         if job.vertices is not None:
             v = job.vertices.to(torch.float32)
             slots.vertices[s] = torch.cat([v, v[-1:].expand(slots.vertices.shape[1] - len(v), 2)])
-        slots.keys[s] = np.uint64(job.key)
+        slots.job_key[s] = slots.keys[s] = np.uint64(job.key)
         slots.draws[s] = 0
         slots.started[s] = now
         slots.steps[s] = 0
@@ -412,6 +467,111 @@ class _Chain:
 _SPARE = 64  # slots kept in the tail for speculative retries
 
 
+class _Book:
+    """What became of each layout's attempts, and the speculative retries in flight.
+
+    A layout is its first attempt, in order, that did not restart (it finished, or gave up after
+    the last restart); attempts decoded ahead of time wait here until the ones before them have
+    restarted, and once a layout is made its other slots are dropped.
+    """
+
+    def __init__(self, results: list[JobResult | None], n_jobs: int, stats: DecodeStats, memo: bool):
+        self.results = results
+        self.memo = memo  # objects are functions of their category and the tokens before them (arg-max)
+        self.known: dict[tuple[int, bytes], torch.Tensor] = {}  # (group, tokens before a place) -> failed
+        self.stats = stats
+        self.restarts: dict[int, dict[int, int]] = {}  # job -> {attempt that restarted: its rejections}
+        self.waiting: dict[int, dict[int, JobResult]] = {}  # job -> {finished attempt: its result}
+        self.highest = np.zeros(n_jobs, dtype=np.int64)  # the job's latest attempt started
+        self.chains: dict[int, _Chain] = {}  # parent slot -> its speculative retries
+
+    def restarted(self, slots: _Slots, job: int, attempt: int, rejected: int) -> None:
+        self.restarts.setdefault(job, {})[attempt] = rejected
+        self._settle(slots, job)
+
+    def finished(self, slots: _Slots, job: int, attempt: int, result: JobResult) -> None:
+        self.waiting.setdefault(job, {})[attempt] = result
+        self._settle(slots, job)
+
+    def _settle(self, slots: _Slots, job: int) -> None:
+        restarts = self.restarts.get(job, {})
+        k = 0
+        while k in restarts:
+            k += 1
+        result = self.waiting.get(job, {}).get(k)
+        if result is None:
+            return
+        result.rejected += sum(n for a, n in restarts.items() if a < k)
+        self.results[job] = result
+        self.restarts.pop(job, None)
+        self.waiting.pop(job, None)
+        for s_ in (slots.job == job).nonzero().squeeze(-1).tolist():
+            self.drop(slots, s_)
+            self.stats.cancelled += 1
+
+    def known_at(self, slots: _Slots, idx: torch.Tensor, place: torch.Tensor) -> torch.Tensor:
+        """(R, V) the categories known to fail at position ``place`` after the slots' tokens."""
+        out = torch.zeros(len(idx), tk.VOCAB_SIZE, dtype=torch.bool)
+        if self.memo:
+            for n, (s_, p) in enumerate(zip(idx.tolist(), place.tolist(), strict=True)):
+                got = self.known.get((int(slots.group[s_]), slots.seq[s_, :p].numpy().tobytes()))
+                if got is not None:
+                    out[n] = got
+        return out
+
+    def remember(self, slots: _Slots, idx: torch.Tensor, place: torch.Tensor) -> None:
+        """Keep the slots' failures at ``place`` for every later visit of the same place."""
+        if self.memo:
+            for s_, p in zip(idx.tolist(), place.tolist(), strict=True):
+                self.known[(int(slots.group[s_]), slots.seq[s_, :p].numpy().tobytes())] = slots.failed[s_].clone()
+
+    def drop(self, slots: _Slots, s_: int) -> None:
+        """Free slot ``s_`` and the forks of its speculative retries."""
+        chain = self.chains.pop(s_, None)
+        if chain is not None:
+            slots.job[[f for _, f, _, _ in chain.items if f >= 0]] = FREE
+        slots.job[s_] = FREE
+
+
+def _new_attempt(slots: _Slots, idx: torch.Tensor, attempt: torch.Tensor, book: _Book) -> None:
+    """Reset the slots ``idx`` to the start of the given attempts (right after the prefix)."""
+    slots.attempt[idx] = attempt
+    slots.keys[idx.numpy()] = attempt_keys(slots.job_key[idx.numpy()], attempt.numpy())
+    slots.draws[idx.numpy()] = 0
+    slots.rejected[idx] = 0
+    slots.fails[idx] = 0
+    slots.failed[idx] = book.known_at(slots, idx, slots.prefix_len[idx])
+    slots.count[idx] = slots.n_fixed_furniture[idx]
+
+
+def _start_ahead(slots: _Slots, cache: KVCache, book: _Book, options: DecodeOptions, stats: DecodeStats) -> bool:
+    """Start the next attempt of layouts that restarted, in spare slots (at most half of them; the
+    rest stay for speculative retries). Returns whether any started."""
+    free = (slots.job == FREE).nonzero().squeeze(-1).tolist()[: int((slots.job == FREE).sum()) // 2]
+    if not free:
+        return False
+    cand = ((slots.job >= 0) & (slots.attempt > 0) & ~slots.gave_up).nonzero().squeeze(-1).tolist()
+    src, dst, nxt = [], [], []
+    for s_ in cand:
+        j, a = int(slots.job[s_]), int(slots.attempt[s_])
+        if book.highest[j] != a or a >= options.max_restarts or j in book.waiting:
+            continue
+        book.highest[j] = a + 1
+        src.append(s_)
+        dst.append(free.pop())
+        nxt.append(a + 1)
+        if not free:
+            break
+    if not dst:
+        return False
+    d = torch.tensor(dst)
+    _copy_slots(slots, cache, torch.tensor(src), d)
+    _new_attempt(slots, d, torch.tensor(nxt), book)
+    stats.ahead += len(dst)
+    _after_failure(slots, d, slots.prefix_len[d], options, stats, book, begin=torch.ones(len(d), dtype=torch.bool))
+    return True
+
+
 def _renumber(chains: dict[int, _Chain], keep: torch.Tensor) -> dict[int, _Chain]:
     """The chains after keeping only the slots ``keep`` (sorted; it holds every busy slot)."""
     new = {old: i for i, old in enumerate(keep.tolist())}
@@ -420,10 +580,11 @@ def _renumber(chains: dict[int, _Chain], keep: torch.Tensor) -> dict[int, _Chain
 
 
 def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options: DecodeOptions,
-                      lo: torch.Tensor, span: torch.Tensor, stats: DecodeStats, chains: dict[int, _Chain],
+                      lo: torch.Tensor, span: torch.Tensor, stats: DecodeStats, book: _Book,
                       may_fork: bool) -> None:  # fmt: skip
+    chains = book.chains
     start = slots.length[idx] - tk.ROW
-    fails = _check(slots, idx, options, lo, span, stats)
+    fails = _check(slots, idx, options, lo, span, stats, book)
     cat = slots.seq[idx, start]
     fork = slots.job[idx] == FORK
     passed = {int(i): not bool(f) for i, f in zip(idx[fork].tolist(), fails[fork].tolist(), strict=True)}
@@ -459,7 +620,7 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
             slots.fails[s_] += failures - 1
             stats.rejected += failures - 1
             slots.draws[s_] = np.uint64(end)
-            retry.extend(_after_failure(slots, torch.tensor([s_]), torch.tensor([st_]), options, stats))
+            retry.extend(_after_failure(slots, torch.tensor([s_]), torch.tensor([st_]), options, stats, book))
             continue
         stats.rejected += failures
         kind, f, after = winner
@@ -470,7 +631,7 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
             slots.draws[s_] = np.uint64(after)
             continue
         slots.rejected[f] = slots.rejected[s_] + failures  # the fork takes the layout over
-        _keep_first_place_failures(slots, torch.tensor([f]), torch.tensor([st_]), slots.failed[s_ : s_ + 1])
+        book.remember(slots, torch.tensor([s_]), torch.tensor([st_]))
         slots.draws[f] = np.uint64(after)
         slots.job[f] = slots.job[s_]
         slots.job[s_] = FREE
@@ -478,13 +639,13 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
     bad = idx[normal]
     if len(bad):
         slots.failed[bad, cat[normal]] = True
-        retry.extend(_after_failure(slots, bad, start[normal], options, stats))
+        retry.extend(_after_failure(slots, bad, start[normal], options, stats, book))
     if may_fork and options.attributes == "argmax" and retry:
         _speculate(slots, cache, retry, options, chains)
 
 
 def _check(slots: _Slots, idx: torch.Tensor, options: DecodeOptions, lo: torch.Tensor, span: torch.Tensor,
-           stats: DecodeStats) -> torch.Tensor:  # fmt: skip
+           stats: DecodeStats, book: _Book) -> torch.Tensor:  # fmt: skip
     """Check the objects that end the slots ``idx`` and accept those that pass; (R,) bool failed."""
     start = slots.length[idx] - tk.ROW
     rows = slots.seq[idx.unsqueeze(1), start.unsqueeze(1) + torch.arange(tk.ROW)]  # (R, 6)
@@ -501,11 +662,11 @@ def _check(slots: _Slots, idx: torch.Tensor, options: DecodeOptions, lo: torch.T
         stats.checks += len(idx)
     else:
         fails = torch.zeros(len(idx), dtype=torch.bool)
-    _accept(slots, idx[~fails], box[~fails], cat[~fails])  # forks too: a winning fork keeps its object
+    _accept(slots, idx[~fails], box[~fails], cat[~fails], book)  # forks too: a winning fork keeps its object
     return fails
 
 
-def _accept(slots: _Slots, ok: torch.Tensor, box: torch.Tensor, cat: torch.Tensor) -> None:
+def _accept(slots: _Slots, ok: torch.Tensor, box: torch.Tensor, cat: torch.Tensor, book: _Book) -> None:
     if not len(ok):
         return
     c = slots.count[ok].clamp(max=_MAX_FURNITURE - 1)
@@ -513,7 +674,7 @@ def _accept(slots: _Slots, ok: torch.Tensor, box: torch.Tensor, cat: torch.Tenso
     slots.cats[ok, c] = cat
     slots.count[ok] += 1
     slots.fails[ok] = 0
-    slots.failed[ok] = False
+    slots.failed[ok] = book.known_at(slots, ok, slots.length[ok])
 
 
 def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], options: DecodeOptions,
@@ -549,7 +710,7 @@ def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], opti
                     break
                 f = free.pop(0)
                 budget -= 1
-                _copy_slot(slots, cache, s_, f)
+                _copy_slots(slots, cache, s_, f)
                 slots.seq[f, pos] = c
                 slots.length[f] = pos + 1
                 slots.job[f] = FORK
@@ -567,61 +728,82 @@ def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], opti
             break
 
 
-def _copy_slot(slots: _Slots, cache: KVCache, src: int, dst: int) -> None:
+def _copy_slots(slots: _Slots, cache: KVCache, src: int | torch.Tensor, dst: int | torch.Tensor) -> None:
     for val in vars(slots).values():
-        if isinstance(val, (torch.Tensor, np.ndarray)) and val.ndim and len(val) == slots.n:
+        if isinstance(val, torch.Tensor) and val.ndim and len(val) == slots.n:
             val[dst] = val[src]
+        elif isinstance(val, np.ndarray) and val.ndim and len(val) == slots.n:
+            val[dst if isinstance(dst, int) else dst.numpy()] = val[src if isinstance(src, int) else src.numpy()]
     cache.k[:, dst] = cache.k[:, src]
     cache.v[:, dst] = cache.v[:, src]
 
 
 def _after_failure(slots: _Slots, bad: torch.Tensor, start: torch.Tensor, options: DecodeOptions,
-                   stats: DecodeStats) -> list[tuple[int, int]]:  # fmt: skip
-    """Roll back failed objects (or restart their layouts) and draw their next category.
+                   stats: DecodeStats, book: _Book,
+                   begin: torch.Tensor | None = None) -> list[tuple[int, int]]:  # fmt: skip
+    """Roll back failed objects (or end their attempts) and draw their next category; slots that
+    ``begin`` an attempt have nothing to roll back and draw their first category.
 
     With arg-max attributes, an object is a function of its category and the tokens before it, so
     drawing a category that already failed at this place repeats a known failure: it is counted
-    as one without decoding it again (what decoding it would give, at no cost). The place right
-    after the prefix looks the same in every attempt, so failures there stay known across restarts.
+    as one without decoding it again (what decoding it would give, at no cost). Failures at a place
+    are remembered for every later visit of it: in later attempts and in the condition's other
+    variations.
     """
     known_repeat = options.attributes == "argmax"
     retry: list[tuple[int, int]] = []  # slots now decoding a fresh candidate object: (slot, position)
+    begin = torch.zeros(len(bad), dtype=torch.bool) if begin is None else begin
+    live = slots.job[bad] >= 0  # a slot dropped meanwhile (its layout was made) has nothing left to do
+    bad, start, begin = bad[live], start[live], begin[live]
     while len(bad):
-        stats.rejected += len(bad)
-        slots.rejected[bad] += 1
-        slots.fails[bad] += 1
-        _keep_first_place_failures(slots, bad, start, slots.failed[bad])
-        restart = slots.fails[bad] > options.max_attempts
-        pos = start
-        if restart.any():  # too many failures: restart after the prefix, or give up and keep what it has
-            r = bad[restart]
-            slots.restarts[r] += 1
-            slots.fails[r] = 0
-            slots.failed[r] = slots.failed_first[r]
-            slots.count[r] = slots.n_fixed_furniture[r]
-            done = restart & (slots.restarts[bad] > options.max_restarts)
-            slots.seq[bad[done], start[done]] = tk.STOP
-            slots.length[bad[done]] = start[done] + 1
-            pos = torch.where(restart, slots.prefix_len[bad], start)
-            live = ~done
-            bad, pos, restart = bad[live], pos[live], restart[live]
+        c = bad[~begin]
+        stats.rejected += len(c)
+        slots.rejected[c] += 1
+        slots.fails[c] += 1
+        book.remember(slots, c, start[~begin])
+        restart = (slots.fails[bad] > options.max_attempts) & ~begin
+        if restart.any():  # too many failures: the attempt ends
+            go_on = torch.ones(len(bad), dtype=torch.bool)
+            go_on[restart] = _end_attempts(slots, bad[restart], start[restart], options, book)
+            bad, start, restart, begin = bad[go_on], start[go_on], restart[go_on], begin[go_on]
             if not len(bad):
                 return retry
-        logits = torch.where(restart.unsqueeze(1), slots.prefix_logits[bad], slots.cat_logits[bad])
+        begin = begin | restart
+        pos = torch.where(begin, slots.prefix_len[bad], start)
+        logits = torch.where(begin.unsqueeze(1), slots.prefix_logits[bad], slots.cat_logits[bad])
         tok = _redraw(slots, bad, pos, logits, options)
         fresh = (pos % tk.ROW == 0) & (tok != tk.STOP)
         repeat = fresh & slots.failed[bad, tok] if known_repeat else torch.zeros_like(fresh)
         retry.extend(zip(bad[fresh & ~repeat].tolist(), pos[fresh & ~repeat].tolist(), strict=True))
         stats.known_repeats += int(repeat.sum())
         bad, start = bad[repeat], pos[repeat]
+        begin = torch.zeros(len(bad), dtype=torch.bool)
     return retry
 
 
-def _keep_first_place_failures(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, failed: torch.Tensor) -> None:
-    """The place right after the prefix looks the same in every attempt: categories ``failed``
-    there (R, V) stay known to the slots ``idx`` across restarts."""
-    first = start == slots.prefix_len[idx]
-    slots.failed_first[idx[first]] |= failed[first]
+def _end_attempts(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, options: DecodeOptions,
+                  book: _Book) -> torch.Tensor:  # fmt: skip
+    """The attempts in slots ``idx`` failed an object too often. The last allowed attempt gives up
+    and keeps what it has; another restarts in its slot, unless the next attempt runs already or
+    the layout is made (the slot is dropped). Returns which slots restarted."""
+    out = torch.zeros(len(idx), dtype=torch.bool)
+    for n, (s_, p) in enumerate(zip(idx.tolist(), start.tolist(), strict=True)):
+        j, a = int(slots.job[s_]), int(slots.attempt[s_])
+        if a >= options.max_restarts:
+            slots.seq[s_, p] = tk.STOP
+            slots.length[s_] = p + 1
+            slots.gave_up[s_] = True
+            continue
+        book.restarted(slots, j, a, int(slots.rejected[s_]))
+        if int(slots.job[s_]) == FREE:  # the layout was made by a later attempt that had finished
+            continue
+        if book.highest[j] > a:  # the next attempt is under way in another slot
+            book.drop(slots, s_)
+            continue
+        book.highest[j] = a + 1
+        _new_attempt(slots, torch.tensor([s_]), torch.tensor([a + 1]), book)
+        out[n] = True
+    return out
 
 
 def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.Tensor,

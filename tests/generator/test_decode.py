@@ -123,7 +123,7 @@ def naive(model, bounds, job, opt):
     lo, span = bounds.ranges()
     room = model.encode_room(job.mask.unsqueeze(0)) if job.mask is not None else None
     seq, P = job.prefix.tolist(), len(job.prefix)
-    draws, fails, restarts, rejected = 0, 0, 0, 0
+    key, draws, fails, restarts, rejected = job.key, 0, 0, 0, 0
     boxes, cats = [], []
 
     def logits_now():
@@ -132,7 +132,7 @@ def naive(model, bounds, job, opt):
 
     def draw(lg, allowed):
         nonlocal draws
-        u = torch.from_numpy(dc.uniform(np.array([job.key], dtype=np.uint64), np.array([draws], dtype=np.uint64)))
+        u = torch.from_numpy(dc.uniform(np.array([key], dtype=np.uint64), np.array([draws], dtype=np.uint64)))
         draws += 1
         return int(dc.nucleus(lg.unsqueeze(0), allowed.unsqueeze(0), opt.top_p, u))
 
@@ -174,11 +174,13 @@ def naive(model, bounds, job, opt):
         rejected += 1
         fails += 1
         start = q - 5
-        if fails > opt.max_attempts:
+        if fails > opt.max_attempts:  # the attempt ends: give up after the last one, else start the next
+            if restarts == opt.max_restarts:
+                return seq[:start] + [tk.STOP], rejected, restarts
             restarts += 1
             fails = 0
-            if restarts > opt.max_restarts:
-                return seq[:start] + [tk.STOP], rejected, restarts
+            key = int(dc.attempt_keys(np.array([job.key], dtype=np.uint64), np.array([restarts]))[0])
+            draws = 0
             boxes, cats = [], []
             seq = seq[:P]
             cat_logits = prefix_logits
@@ -191,19 +193,24 @@ def naive(model, bounds, job, opt):
             return seq, rejected, restarts
 
 
-@pytest.mark.parametrize("floor_plan,slots,attempts", [(False, 3, 5), (True, 2, 5), (False, 40, 5), (False, 40, 2)])
-def test_the_batched_engine_decodes_exactly_what_a_naive_decoder_does(floor_plan, slots, attempts):
+@pytest.mark.parametrize(
+    "floor_plan,slots,attempts,restarts",
+    [(False, 3, 5, 1), (True, 2, 5, 1), (False, 40, 5, 1), (False, 40, 2, 4), (True, 20, 1, 6)],
+)
+def test_the_batched_engine_decodes_exactly_what_a_naive_decoder_does(floor_plan, slots, attempts, restarts):
     """With fewer slots than layouts, slots are reused; with more, spare slots decode speculative
-    retries; with few attempts, layouts restart and give up — whatever happens, every layout is
-    what the one-token-at-a-time rules give."""
+    retries and the next attempts of layouts that restarted; with few attempts, layouts restart
+    and give up — whatever happens, every layout is what the one-token-at-a-time rules give."""
     model = _model(floor_plan)
     bounds = tk.Bounds((-3.0, -3.0, 0.1, 0.05), (3.0, 3.0, 6.0, 6.0))
-    opt = dc.DecodeOptions(max_attempts=attempts, max_restarts=4 if attempts == 2 else 1, slots=slots)
+    opt = dc.DecodeOptions(max_attempts=attempts, max_restarts=restarts, slots=slots)
     jobs = _jobs(bounds, model, n=4)
     stats = dc.DecodeStats()
     results = dc.decode(model, bounds, jobs, opt, stats)
     assert stats.rejected > 0 and stats.checks > 0 and stats.known_repeats > 0  # roll-backs happened
     assert stats.forks > 0 if slots > len(jobs) else True
+    if slots > len(jobs) and restarts > 1:  # attempts decoded side by side, and some dropped
+        assert stats.ahead > 0 and stats.cancelled > 0
     for job, res in zip(jobs, results, strict=True):
         seq, rejected, restarts = naive(model, bounds, job, opt)
         assert res.tokens.tolist() == seq
@@ -222,3 +229,23 @@ def test_layouts_do_not_depend_on_their_batch():
     assert alone[0].tokens.tolist() == together[4].tokens.tolist()
     assert [r.tokens.tolist() for r in reordered[::-1]] == [r.tokens.tolist() for r in together]
     assert math.isfinite(sum(r.seconds for r in together))
+
+
+def test_variations_of_one_condition_share_what_failed_where_without_changing_a_layout():
+    """Failures are remembered per place (the tokens before it) within a group of jobs that differ
+    only in their random stream: fewer objects are decoded, every layout stays what it was."""
+    model = _model()
+    bounds = tk.Bounds((-3.0, -3.0, 0.1, 0.05), (3.0, 3.0, 6.0, 6.0))
+    base = _jobs(bounds, model, n=2)
+    jobs = [dc.Job(j.prefix, 7000 + 10 * i + v, j.vertices, j.centre, j.mask) for i, j in enumerate(base) for v in range(4)]
+    opt = dc.DecodeOptions(max_attempts=3, max_restarts=3, slots=4)
+    together = dc.DecodeStats()
+    res = dc.decode(model, bounds, jobs, opt, together)
+    alone = dc.DecodeStats()
+    for job, r in zip(jobs, res, strict=True):
+        one = dc.decode(model, bounds, [job], dc.DecodeOptions(max_attempts=3, max_restarts=3, slots=1), alone)[0]
+        seq, rejected, restarts = naive(model, bounds, job, opt)
+        assert r.tokens.tolist() == one.tokens.tolist() == seq
+        assert (r.rejected, r.attempts) == (one.rejected, one.attempts) == (rejected, restarts + 1)
+    assert dc._groups(jobs) == [0] * 4 + [1] * 4
+    assert together.rejected == alone.rejected and together.checks < alone.checks
