@@ -6,7 +6,8 @@ plan's bounding box, centred at the origin, theta 0), then the doors and windows
 the stop token 256 ends the sequence. Values fall into 256 bins between one global min/max per
 attribute; theta uses the fixed range ``[-pi + 2pi/256, pi]`` with a wrap rule, so axis-aligned
 angles land on exact bins. Training augmentation (4 quarter turns x optional mirror, furniture rows
-shuffled) lives here too, because it must transform rows, floor plans and bounds consistently.
+shuffled or in a given order) lives here too, because it must transform rows, floor plans and
+bounds consistently.
 """
 
 from __future__ import annotations

@@ -62,6 +62,7 @@ class TrainConfig:
     grad_clip: float = 1.0
     sigma: float = 1.0
     seed: int = 0
+    order: str = "random"  # furniture row order: "random" (shuffled each time, as the reference) or "largest-first"
     threads: int = 0  # 0: torch's default
     eval_train_ergo: bool = False  # also measure L_E on training batches of variants that do not use it
 
@@ -73,7 +74,7 @@ class TrainConfig:
         return {"out": str(self.out), "variant": self.variant, "data": self.data, "model": self.model,
                 "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr,
                 "warmup_epochs": self.warmup_epochs, "weight_decay": self.weight_decay,
-                "grad_clip": self.grad_clip, "sigma": self.sigma, "seed": self.seed,
+                "grad_clip": self.grad_clip, "sigma": self.sigma, "seed": self.seed, "order": self.order,
                 "eval_train_ergo": self.eval_train_ergo}  # fmt: skip
 
     def fingerprint(self) -> str:
@@ -85,7 +86,7 @@ class TrainConfig:
 _TRAIN_KEYS: dict[str, tuple[type, ...]] = {
     "variant": (str,), "epochs": (int,), "batch_size": (int,), "lr": (float, int), "warmup_epochs": (float, int),
     "weight_decay": (float, int), "grad_clip": (float, int), "sigma": (float, int), "seed": (int,),
-    "threads": (int,), "out": (str,), "eval_train_ergo": (bool,),
+    "threads": (int,), "out": (str,), "eval_train_ergo": (bool,), "order": (str,),
 }  # fmt: skip
 _DATA_KEYS = {"kind": (str,), "room_type": (str,), "train_rooms": (int,), "val_rooms": (int,), "seed": (int,),
               "train": (str,), "val": (str,)}  # fmt: skip
@@ -114,7 +115,7 @@ def read_config(path: str | Path) -> TrainConfig:
     [data]              # kind = "synthetic" (room_type, train_rooms, val_rooms, seed) or "jsonl" (train, val)
     [model]             # preset = "paper" | "small" | "demo" | "tiny", plus any size/room-encoder override
     [train]             # variant, epochs, batch_size, lr, warmup_epochs, weight_decay, grad_clip, sigma,
-                        # seed, threads, out (relative to the config file's folder)
+                        # seed, order (random | largest-first), threads, out (relative to the config's folder)
     ```
     """
     from evalkit.run import load_toml
@@ -145,6 +146,8 @@ def _validate(cfg: TrainConfig, path: Path | str) -> None:
 
     if cfg.variant not in VARIANTS:
         raise bad("train", "variant", f"must be one of {', '.join(VARIANTS)}, got {cfg.variant!r}")
+    if cfg.order not in ORDERS:
+        raise bad("train", "order", f"must be one of {', '.join(ORDERS)}, got {cfg.order!r}")
     for key in ("epochs", "batch_size"):
         if getattr(cfg, key) < 1:
             raise bad("train", key, f"must be at least 1, got {getattr(cfg, key)}")
@@ -198,15 +201,36 @@ class Batch:
     masks: torch.Tensor | None  # (B, 3, S, S) for floor-plan models
 
 
-class LayoutData:
-    """Layouts prepared once (rows in the room-centred frame, ergonomic weights)."""
+ORDERS = ("random", "largest-first")
 
-    def __init__(self, layouts: Sequence[Layout], bounds: tk.Bounds, model_cfg: ModelConfig):
+
+def largest_first(rows: tk.Rows) -> tk.Rows:
+    """The furniture rows sorted by footprint area, largest first (ties: category id, then stored
+    order); the room, door and window rows stay in front. Rotations and mirrors keep the order."""
+    f = rows.n_fixed
+    area = rows.values[f:, 3] * rows.values[f:, 4]
+    order = np.lexsort((np.arange(len(area)), rows.category[f:], -area))
+    return tk.augment(rows, 0, order)
+
+
+class LayoutData:
+    """Layouts prepared once (rows in the room-centred frame, ergonomic weights).
+
+    ``order``: how training batches order the furniture rows — ``random`` draws a new order for
+    every batch; ``largest-first`` keeps the rows sorted by footprint, for batches and evaluation.
+    """
+
+    def __init__(self, layouts: Sequence[Layout], bounds: tk.Bounds, model_cfg: ModelConfig, order: str = "random"):
         kept = [lay for lay in layouts if len(lay.objects) < tk.MAX_ROWS]
         self.skipped = len(layouts) - len(kept)
         if not kept:
             raise EvalkitError("no layout fits a sequence (at most 20 objects each)")
+        if order not in ORDERS:
+            raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
+        self.order = order
         self.rows = [tk.layout_rows(lay) for lay in kept]
+        if order == "largest-first":
+            self.rows = [largest_first(r) for r in self.rows]
         self.ids = [lay.id for lay in kept]
         self.weights = np.array([r["ergo_raw"] for r in ergonomics.score_layouts(kept)], dtype=np.float32)
         self.bounds = bounds
@@ -216,13 +240,14 @@ class LayoutData:
         return len(self.rows)
 
     def batch(self, idx: Sequence[int], rng: np.random.Generator | None = None) -> Batch:
-        """Rows ``idx``; with ``rng`` each gets a random symmetry and furniture order."""
+        """Rows ``idx``; with ``rng`` each gets a random symmetry (and, for ``random``, furniture order)."""
         seqs, n_rows, verts = [], [], []
         for i in idx:
             rows = self.rows[i]
             if rng is not None:
                 n_furn = len(rows.category) - rows.n_fixed
-                rows = tk.augment(rows, int(rng.integers(8)), rng.permutation(n_furn))
+                sym = int(rng.integers(8))  # drawn before the permutation: runs stay reproducible
+                rows = tk.augment(rows, sym, rng.permutation(n_furn) if self.order == "random" else None)
             seqs.append(tk.encode_rows(rows.category, rows.values, self.bounds))
             n_rows.append(len(rows.category))
             verts.append(torch.from_numpy(rows.vertices))
@@ -369,7 +394,8 @@ def train(cfg: TrainConfig, *, progress: bool = True, stop_after: int | None = N
     train_layouts, val_layouts = load_data(cfg)
     mcfg = cfg.model_config()
     bounds = tk.Bounds.from_json(state["bounds"]) if state else tk.Bounds.from_layouts(train_layouts)
-    train_data, val_data = LayoutData(train_layouts, bounds, mcfg), LayoutData(val_layouts, bounds, mcfg)
+    train_data = LayoutData(train_layouts, bounds, mcfg, cfg.order)
+    val_data = LayoutData(val_layouts, bounds, mcfg, cfg.order)
     skipped = train_data.skipped + val_data.skipped
     note = f" ({skipped} with more than 20 objects left out)" if skipped else ""
     _log(f"data: {len(train_data)} train / {len(val_data)} val layouts{note}, "

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -48,6 +49,34 @@ def test_batch_losses_follow_the_variant_on_a_real_batch():
     assert float(losses["loss-only"][0]) == pytest.approx(float(ce.mean() + le.mean()))
     assert float(losses["full"][0]) == pytest.approx(float((ce * (1 - w)).mean() + (le * w).mean()))
     assert (w > 0).all() and (w < 1).all() and (le > 0).all()
+
+
+def test_largest_first_data_keeps_furniture_sorted_by_footprint_through_every_augmentation():
+    layouts = synthetic.generate("bedroom", 8, split="train", seed=4)
+    bounds = tk.Bounds.from_layouts(layouts)
+    cfg = preset("tiny", dropout=0.0)
+    shuffled = tr.LayoutData(layouts, bounds, cfg)
+    data = tr.LayoutData(layouts, bounds, cfg, order="largest-first")
+    rng = np.random.default_rng(0)
+    orders_seen = set()
+    for _ in range(3):
+        for d in (data, shuffled):
+            batch = d.batch(range(8), rng)
+            for b, lay in enumerate(layouts):
+                n = int(batch.n_rows[b])
+                rows = batch.tokens[b, : 6 * n].view(n, 6)
+                f = 1 + len([o for o in lay.objects if o.is_opening])
+                assert rows[:f, 0].tolist() == [0] + [o.category_id for o in lay.objects if o.is_opening]
+                cats = rows[f:, 0].tolist()
+                assert sorted(cats) == sorted(o.category_id for o in lay.furniture)
+                if d is data:  # footprints fall (every symmetry keeps w and d)
+                    key = lambda io: (-io[1].w * io[1].d, io[1].category_id, io[0])  # noqa: E731
+                    assert cats == [o.category_id for _, o in sorted(enumerate(lay.furniture), key=key)]
+                else:
+                    orders_seen.add((b, tuple(cats)))
+    assert len(orders_seen) > 8  # the default still shuffles
+    with pytest.raises(ValueError):
+        tr.LayoutData(layouts, bounds, cfg, order="by-name")
 
 
 def test_sample_cross_entropy_counts_the_stop_token_but_not_the_padding():
@@ -130,6 +159,7 @@ def test_a_killed_run_resumes_to_the_same_model(tmp_path):
         ('[data]\nkind = "csv"', "[data] kind: must be synthetic or jsonl"),
         ('[data]\nkind = "jsonl"\ntrain = "missing.jsonl"\nval = "v.jsonl"', "[data] train: no such file"),
         ("[optim]\nlr = 1", "[optim]: unknown section"),
+        ('[train]\norder = "smallest-first"', "[train] order: must be one of random, largest-first"),
         ("[train]\nepochs = [", "train.toml"),
     ],
 )
