@@ -237,7 +237,8 @@ def test_variations_of_one_condition_share_what_failed_where_without_changing_a_
     model = _model()
     bounds = tk.Bounds((-3.0, -3.0, 0.1, 0.05), (3.0, 3.0, 6.0, 6.0))
     base = _jobs(bounds, model, n=2)
-    jobs = [dc.Job(j.prefix, 7000 + 10 * i + v, j.vertices, j.centre, j.mask) for i, j in enumerate(base) for v in range(4)]
+    jobs = [dc.Job(j.prefix, 7000 + 10 * i + v, j.vertices, j.centre, j.mask)
+            for i, j in enumerate(base) for v in range(4)]  # fmt: skip
     opt = dc.DecodeOptions(max_attempts=3, max_restarts=3, slots=4)
     together = dc.DecodeStats()
     res = dc.decode(model, bounds, jobs, opt, together)
