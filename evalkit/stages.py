@@ -250,7 +250,9 @@ def _describe_pair(layout, i: int, j: int, ratio: float) -> str:
 
 
 def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress: bool = True) -> Any:
-    """Form the comparison sets and discard those with an intersection; writes ``sets.csv``."""
+    """Form the comparison sets and discard those with an intersection, or with a layout its
+    generator gave up on (``meta.gave_up``: no attempt fitted within the restarts, so it is no
+    sample of the generator; the reference discards such layouts); writes ``sets.csv``."""
     import pandas as pd
     import torch
 
@@ -300,6 +302,9 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
                 n, desc = verdict[lays[v].id]
                 if n:
                     reason, bad_src, pair = "intersection", s, desc
+                    break
+                if lays[v].meta.get("gave_up"):
+                    reason, bad_src = "gave-up", s
                     break
             rows.append({"set_id": set_id(fp, v), "floor_plan_id": fp, "variation": v, "kept": int(not reason),
                          "reason": reason, "source": bad_src, "pair": pair})  # fmt: skip

@@ -202,6 +202,29 @@ def test_filter_and_score_a_run(tmp_path, capsys):
     assert m["filter"]["sets"] == 20 and m["score"]["layouts"] == 60
 
 
+def test_a_layout_its_generator_gave_up_on_discards_its_set(tmp_path):
+    import dataclasses
+
+    from evalkit.layout import write_layouts
+
+    cfg = tmp_path / "g.toml"
+    cfg.write_text('[data]\nrooms = 8\ntrain_rooms = 20\n[generate]\nvariations = 2\n'
+                   '[sources.retrieval]\nsampler = "retrieval"\n')
+    run = stages.generate(cfg, folder=tmp_path / "run", progress=False)
+    before = stages.filter_sets(run.root, progress=False)
+    kept = before[before["kept"] == 1]
+    assert len(kept)
+    fp, v = kept.iloc[0]["floor_plan_id"], int(kept.iloc[0]["variation"])
+    path = run.layouts_path("retrieval", fp)
+    lays = read_layouts(path)
+    lays[v] = dataclasses.replace(lays[v], meta={**lays[v].meta, "gave_up": True})
+    write_layouts(path, lays)
+    after = stages.filter_sets(run.root, progress=False)
+    row = after[(after["floor_plan_id"] == fp) & (after["variation"] == v)].iloc[0]
+    assert (row["kept"], row["reason"], row["source"]) == (0, "gave-up", "retrieval")
+    assert after["kept"].sum() == before["kept"].sum() - 1
+
+
 def test_filter_before_generate_is_a_clear_error(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["filter", str(tmp_path / "empty")]) == 2
