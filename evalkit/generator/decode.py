@@ -160,7 +160,7 @@ def nucleus(logits: torch.Tensor, allowed: torch.Tensor, top_p: float, u: torch.
     ``top_p`` of the mass); tokens not ``allowed`` are then dropped from it, which is what
     re-sampling a forbidden token until an allowed one comes amounts to. Where the nucleus holds
     no allowed token, the most likely allowed token is taken.
-    logits, allowed : (R, V) — u : (R,) float64 in [0, 1) — returns (R,) long
+    logits, allowed : (R, V) — u : (R,) or (R, K) float64 in [0, 1) — returns (R,) or (R, K) long
     """
     probs = torch.softmax(logits.double(), dim=-1)
     sp, order = probs.sort(dim=-1, descending=True, stable=True)
@@ -171,9 +171,11 @@ def nucleus(logits: torch.Tensor, allowed: torch.Tensor, top_p: float, u: torch.
         keep[empty] = order[empty] == best[empty].unsqueeze(-1)
     w = torch.where(keep, sp, torch.zeros_like(sp))
     c = w.cumsum(-1)
-    target = u.to(c.dtype) * c[:, -1]
-    idx = (c <= target.unsqueeze(-1)).sum(-1).clamp(max=logits.shape[-1] - 1)
-    return order.gather(-1, idx.unsqueeze(-1)).squeeze(-1)
+    uu = u.to(c.dtype)
+    target = (uu if uu.dim() == 2 else uu.unsqueeze(1)) * c[:, -1:]  # (R, K)
+    idx = (c.unsqueeze(1) <= target.unsqueeze(-1)).sum(-1).clamp(max=logits.shape[-1] - 1)
+    tok = order.gather(-1, idx)
+    return tok if uu.dim() == 2 else tok.squeeze(1)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -771,12 +773,14 @@ def _after_failure(slots: _Slots, bad: torch.Tensor, start: torch.Tensor, option
         begin = begin | restart
         pos = torch.where(begin, slots.prefix_len[bad], start)
         logits = torch.where(begin.unsqueeze(1), slots.prefix_logits[bad], slots.cat_logits[bad])
-        tok = _redraw(slots, bad, pos, logits, options)
-        fresh = (pos % tk.ROW == 0) & (tok != tk.STOP)
-        repeat = fresh & slots.failed[bad, tok] if known_repeat else torch.zeros_like(fresh)
-        retry.extend(zip(bad[fresh & ~repeat].tolist(), pos[fresh & ~repeat].tolist(), strict=True))
-        stats.known_repeats += int(repeat.sum())
-        bad, start = bad[repeat], pos[repeat]
+        tok, repeats, spent = _redraw(slots, bad, pos, logits, options, slots.fails[bad] if known_repeat else None)
+        slots.rejected[bad] += repeats
+        slots.fails[bad] += repeats
+        stats.rejected += int(repeats.sum())
+        stats.known_repeats += int(repeats.sum()) + int(spent.sum())
+        fresh = (pos % tk.ROW == 0) & (tok != tk.STOP) & ~spent
+        retry.extend(zip(bad[fresh].tolist(), pos[fresh].tolist(), strict=True))
+        bad, start = bad[spent], pos[spent]  # their last draw, a known failure too, is counted above
         begin = torch.zeros(len(bad), dtype=torch.bool)
     return retry
 
@@ -806,17 +810,40 @@ def _end_attempts(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, options
     return out
 
 
-def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.Tensor,
-            options: DecodeOptions) -> torch.Tensor:  # fmt: skip
+def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.Tensor, options: DecodeOptions,
+            fails: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:  # fmt: skip
     """Fill position ``pos`` again from the kept ``logits`` (a category, or for an unconditional
-    restart the room row's first attribute) and cut the slot back to just after it."""
+    restart the room row's first attribute) and cut the slot back to just after it.
+
+    With ``fails`` (the object's failures so far; arg-max attributes), categories known to fail
+    here are drawn past, all in one go, up to the draw that would end the attempt. Returns the
+    token put in place, the known failures drawn before it, and whether the draws were spent (the
+    token is then the last known failure, not yet counted).
+    """
     values_ok, cat_free, cat_fixed = _allowed_tables()
     is_cat = pos % tk.ROW == 0
     allowed = torch.where(is_cat.unsqueeze(1), torch.where(slots.fixed[idx].unsqueeze(1), cat_fixed, cat_free),
                           values_ok)  # fmt: skip
-    tok = nucleus(logits, allowed, options.top_p, _draw(slots, idx))
-    tok = torch.where(is_cat & (pos >= tk.SEQ_LEN - 1), torch.full_like(tok, tk.STOP), tok)
+    R = len(idx)
+    k = torch.ones(R, dtype=torch.long)
+    if fails is not None:
+        k = torch.where(is_cat, options.max_attempts + 1 - fails, k).clamp_min(1)  # draws the attempt has left
+    i = idx.numpy()
+    K = int(k.max())
+    counters = slots.draws[i][:, None] + np.arange(K, dtype=np.uint64)
+    u = uniform(np.repeat(slots.keys[i][:, None], K, axis=1), counters)
+    cand = nucleus(logits, allowed, options.top_p, torch.from_numpy(u))  # (R, K)
+    cand = torch.where((is_cat & (pos >= tk.SEQ_LEN - 1)).unsqueeze(1), torch.full_like(cand, tk.STOP), cand)
+    if fails is None:
+        m, spent = torch.zeros(R, dtype=torch.long), torch.zeros(R, dtype=torch.bool)
+    else:
+        known = is_cat.unsqueeze(1) & (cand != tk.STOP) & slots.failed[idx].gather(1, cand)
+        take = ~known & (torch.arange(K).unsqueeze(0) < k.unsqueeze(1))
+        spent = ~take.any(1)
+        m = torch.where(spent, k - 1, take.to(torch.uint8).argmax(1))
+    tok = cand.gather(1, m.unsqueeze(1)).squeeze(1)
+    slots.draws[i] += (m + 1).numpy().astype(np.uint64)
     slots.cat_logits[idx[is_cat]] = logits[is_cat]  # after a restart: the first object's distribution
     slots.seq[idx, pos] = tok
     slots.length[idx] = pos + 1
-    return tok
+    return tok, m, spent
