@@ -202,15 +202,19 @@ def test_filter_and_score_a_run(tmp_path, capsys):
     assert m["filter"]["sets"] == 20 and m["score"]["layouts"] == 60
 
 
+def _small_run(tmp_path, variations: int, sources: str):
+    """A generated run of 8 synthetic floor plans with the given ``[sources.*]`` sections."""
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(f"[data]\nrooms = 8\ntrain_rooms = 20\n[generate]\nvariations = {variations}\n{sources}")
+    return stages.generate(cfg, folder=tmp_path / "run", progress=False)
+
+
 def test_a_layout_its_generator_gave_up_on_discards_its_set(tmp_path):
     import dataclasses
 
     from evalkit.layout import write_layouts
 
-    cfg = tmp_path / "g.toml"
-    cfg.write_text('[data]\nrooms = 8\ntrain_rooms = 20\n[generate]\nvariations = 2\n'
-                   '[sources.retrieval]\nsampler = "retrieval"\n')
-    run = stages.generate(cfg, folder=tmp_path / "run", progress=False)
+    run = _small_run(tmp_path, 2, '[sources.retrieval]\nsampler = "retrieval"\n')
     before = stages.filter_sets(run.root, progress=False)
     kept = before[before["kept"] == 1]
     assert len(kept)
@@ -232,10 +236,7 @@ def test_filter_before_generate_is_a_clear_error(tmp_path, capsys):
 
 
 def test_sources_marked_filter_false_do_not_discard_sets(tmp_path):
-    cfg = tmp_path / "s.toml"
-    cfg.write_text('[data]\nrooms = 8\ntrain_rooms = 20\n[generate]\nvariations = 3\n'
-                   '[sources.random]\nsampler = "random"\nfilter = false\n')
-    run = stages.generate(cfg, folder=tmp_path / "run", progress=False)
+    run = _small_run(tmp_path, 3, '[sources.random]\nsampler = "random"\nfilter = false\n')
     sets = stages.filter_sets(run.root, progress=False)
     assert "random" not in set(sets["source"])
     m = stages.read_manifest(run)

@@ -388,11 +388,18 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
     return results  # type: ignore[return-value]
 
 
-def _draw(slots: _Slots, idx: torch.Tensor) -> torch.Tensor:
+def _next_uniforms(slots: _Slots, idx: torch.Tensor, k: int) -> tuple[torch.Tensor, np.ndarray]:
+    """The next ``k`` uniforms of the slots' streams, (R, k), without using them up, and their
+    counters (R, k)."""
     i = idx.numpy()
-    u = uniform(slots.keys[i], slots.draws[i])
-    slots.draws[i] += np.uint64(1)
-    return torch.from_numpy(u)
+    counters = slots.draws[i][:, None] + np.arange(k, dtype=np.uint64)
+    return torch.from_numpy(uniform(np.repeat(slots.keys[i][:, None], k, axis=1), counters)), counters
+
+
+def _draw(slots: _Slots, idx: torch.Tensor) -> torch.Tensor:
+    u, _ = _next_uniforms(slots, idx, 1)
+    slots.draws[idx.numpy()] += np.uint64(1)
+    return u[:, 0]
 
 
 def _groups(jobs: list[Job]) -> list[int]:
@@ -549,7 +556,8 @@ def _new_attempt(slots: _Slots, idx: torch.Tensor, attempt: torch.Tensor, book: 
 def _start_ahead(slots: _Slots, cache: KVCache, book: _Book, options: DecodeOptions, stats: DecodeStats) -> bool:
     """Start the next attempt of layouts that restarted, in spare slots (at most half of them; the
     rest stay for speculative retries). Returns whether any started."""
-    free = (slots.job == FREE).nonzero().squeeze(-1).tolist()[: int((slots.job == FREE).sum()) // 2]
+    free = (slots.job == FREE).nonzero().squeeze(-1).tolist()
+    free = free[: len(free) // 2]
     if not free:
         return False
     cand = ((slots.job >= 0) & (slots.attempt > 0) & ~slots.gave_up).nonzero().squeeze(-1).tolist()
@@ -695,9 +703,9 @@ def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], opti
         if budget <= 0 or assumed > options.max_attempts:
             continue
         k = options.max_attempts + 1 - assumed  # draws before the failures would force a restart
-        counters = np.uint64(int(slots.draws[s_])) + np.arange(k, dtype=np.uint64)
-        u = torch.from_numpy(uniform(np.full(k, slots.keys[s_], dtype=np.uint64), counters))
-        cand = nucleus(slots.cat_logits[s_].expand(k, -1), cat_fixed.expand(k, -1), options.top_p, u).tolist()
+        u, counters = _next_uniforms(slots, torch.tensor([s_]), k)
+        counters = counters[0]
+        cand = nucleus(slots.cat_logits[s_ : s_ + 1], cat_fixed.unsqueeze(0), options.top_p, u)[0].tolist()
         seen = set(slots.failed[s_].nonzero().squeeze(-1).tolist()) | {int(slots.seq[s_, pos])}
         items: list[tuple[str, int, int, int]] = []
         for j, c in enumerate(cand):
@@ -828,11 +836,9 @@ def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.T
     k = torch.ones(R, dtype=torch.long)
     if fails is not None:
         k = torch.where(is_cat, options.max_attempts + 1 - fails, k).clamp_min(1)  # draws the attempt has left
-    i = idx.numpy()
     K = int(k.max())
-    counters = slots.draws[i][:, None] + np.arange(K, dtype=np.uint64)
-    u = uniform(np.repeat(slots.keys[i][:, None], K, axis=1), counters)
-    cand = nucleus(logits, allowed, options.top_p, torch.from_numpy(u))  # (R, K)
+    u, _ = _next_uniforms(slots, idx, K)
+    cand = nucleus(logits, allowed, options.top_p, u)  # (R, K)
     cand = torch.where((is_cat & (pos >= tk.SEQ_LEN - 1)).unsqueeze(1), torch.full_like(cand, tk.STOP), cand)
     if fails is None:
         m, spent = torch.zeros(R, dtype=torch.long), torch.zeros(R, dtype=torch.bool)
@@ -842,7 +848,7 @@ def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.T
         spent = ~take.any(1)
         m = torch.where(spent, k - 1, take.to(torch.uint8).argmax(1))
     tok = cand.gather(1, m.unsqueeze(1)).squeeze(1)
-    slots.draws[i] += (m + 1).numpy().astype(np.uint64)
+    slots.draws[idx.numpy()] += (m + 1).numpy().astype(np.uint64)
     slots.cat_logits[idx[is_cat]] = logits[is_cat]  # after a restart: the first object's distribution
     slots.seq[idx, pos] = tok
     slots.length[idx] = pos + 1
