@@ -14,24 +14,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from evalkit.arguments import Parser, positive_int
 from evalkit.errors import EvalkitError
-
-
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be positive, got {value}")
-    return value
-
-
-class Parser(argparse.ArgumentParser):
-    """argparse with usage errors as one line and exit status 2 (give it as ``parser_class``)."""
-
-    def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def build_parser() -> argparse.ArgumentParser:

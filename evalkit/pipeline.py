@@ -114,7 +114,7 @@ def run_pipeline(config: str | Path, *, folder: str | Path | None = None, worker
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from evalkit.cli import positive_int
+    from evalkit.arguments import positive_int
 
     p = sub.add_parser("pipeline", help="every stage in order, skipping those that are up to date")
     p.add_argument("config", type=Path)

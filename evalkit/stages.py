@@ -374,7 +374,7 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from evalkit.cli import positive_int
+    from evalkit.arguments import positive_int
 
     g = sub.add_parser("generate", help="every source's layouts for the split's floor plans")
     g.add_argument("config", type=Path, help="run configuration (TOML)")

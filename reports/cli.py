@@ -7,7 +7,7 @@ from pathlib import Path
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from evalkit.cli import positive_int
+    from evalkit.arguments import positive_int
 
     r = sub.add_parser("report", help="figures, tables and an HTML report from a run folder")
     r.add_argument("run", type=Path)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from evalkit.cli import Parser, positive_int
+from evalkit.arguments import Parser, positive_int
 from evalkit.errors import EvalkitError
 
 

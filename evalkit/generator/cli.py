@@ -11,7 +11,7 @@ import shutil
 import time
 from pathlib import Path
 
-from evalkit.cli import positive_int
+from evalkit.arguments import positive_int
 
 
 def register(sub: argparse._SubParsersAction) -> None:

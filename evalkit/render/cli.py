@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from evalkit.cli import positive_int
+from evalkit.arguments import positive_int
 from evalkit.errors import EvalkitError
 
 
