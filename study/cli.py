@@ -70,6 +70,8 @@ def register(subparsers) -> None:
     s.add_argument("--host", default="127.0.0.1", help="127.0.0.1 (default) or 0.0.0.0 for the lab's network")
     s.add_argument("--port", type=int, default=8000)
     s.add_argument("--db", type=Path, help="SQLite file (default RUN/study/local.sqlite)")
+    s.add_argument("--max-connections", type=positive_int, default=500,
+                   help="connections served at once; more are answered 503 (default 500)")  # fmt: skip
     s.set_defaults(func=cmd_serve)
 
     e = sub.add_parser("export", help="the local server's answers as a results CSV")
@@ -152,12 +154,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from study.server import StudyServer
 
     run = _run(args.run)
-    server = StudyServer(run, _cfg(run), host=args.host, port=args.port, db=args.db)
+    server = StudyServer(run, _cfg(run), host=args.host, port=args.port, db=args.db,
+                         max_connections=args.max_connections)  # fmt: skip
     print(f"study server on {server.url}/ (answers in {server.db.path}); Ctrl-C stops it")
-    try:
-        server.serve_forever()
-    finally:
-        server.httpd.server_close()
+    server.serve_forever()
     return 0
 
 

@@ -45,6 +45,8 @@ class StudyConfig:
     masters: bool = False
     sandbox: bool = True
     media_base_url: str = ""  # where renders/ is hosted for MTurk, e.g. https://host/run/renders
+    # local server: an assignment not submitted within this many seconds is released (its slot freed)
+    assignment_timeout: int = 3600
     # analysis
     consistency_points: int = 2  # answers to one pair more than this far apart are inconsistent
     consistency_share: float = 0.10  # a worker inconsistent on more than this share of pairs is dropped
@@ -69,7 +71,7 @@ class StudyConfig:
 
 ANALYSIS_KEYS = ("consistency_points", "consistency_share", "min_seconds", "sentinel_fail_share", "bootstrap")
 _INTS_POSITIVE = ("sets", "workers", "repetitions", "pairs_per_hit", "lifetime_seconds", "duration_seconds",
-                  "bootstrap")  # fmt: skip
+                  "bootstrap", "assignment_timeout")  # fmt: skip
 _INTS_NONNEG = ("min_approval_rate", "min_approved", "auto_approval_delay_seconds", "consistency_points")
 _STRINGS = ("sentinel_source", "title", "description", "keywords", "media_base_url")
 _BOOLS = ("masters", "sandbox")
@@ -126,6 +128,8 @@ def parse_study_config(section: dict[str, Any] | None, where: str = "config.toml
                 raise bad(key, f"out of range, got {value}")
         out[key] = value
     cfg = StudyConfig(**out)
+    if cfg.assignment_timeout > 7 * 24 * 3600:
+        raise bad("assignment_timeout", f"at most a week (604800 s), got {cfg.assignment_timeout}")
     if cfg.min_approval_rate > 100:
         raise bad("min_approval_rate", f"a percentage, got {cfg.min_approval_rate}")
     if cfg.media_base_url and not re.match(r"https?://[^\s]+$", cfg.media_base_url):

@@ -110,9 +110,11 @@ def trials_for(comparisons: Sequence[Comparison], media: Media, *, notes: bool =
     return out
 
 
-def render_hit(comparisons: Sequence[Comparison], media: Media, cfg, *, mode: str, submit_url: str = "") -> str:
+def render_hit(comparisons: Sequence[Comparison], media: Media, cfg, *, mode: str, submit_url: str = "",
+               token: str = "") -> str:  # fmt: skip
     """One HIT page. ``cfg`` is a :class:`study.config.StudyConfig` (title and, for ``mturk``, the
-    externalSubmit URL); ``submit_url`` overrides where ``local`` pages post."""
+    externalSubmit URL); ``submit_url`` overrides where ``local`` pages post, and ``token`` (the
+    study server's per-assignment secret) goes into a ``local`` page's form."""
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     if not comparisons:
@@ -120,13 +122,15 @@ def render_hit(comparisons: Sequence[Comparison], media: Media, cfg, *, mode: st
     hit_id = comparisons[0].hit_id
     if mode == "mturk":
         submit_url = cfg.submit_url
+    if token and mode != "local":
+        raise ValueError("only a local page carries an assignment token")
     trials = trials_for(comparisons, media, notes=mode == "standalone")
     minutes = max(1, round(len(comparisons) * SECONDS_PER_COMPARISON / 60))
     title, question = cfg.title, COMPARISON.question
     if mode == "batch":  # a "$" in the researcher's text must not start an MTurk ${placeholder}
         title, question = (Markup(str(escape(t)).replace("$", "&#36;")) for t in (title, question))
     return environment().get_template("hit.html.j2").render(
-        title=title, question=question, hit_id=hit_id, mode=mode, submit_url=submit_url,
+        title=title, question=question, hit_id=hit_id, mode=mode, submit_url=submit_url, token=token,
         n_trials=len(comparisons), minutes=minutes,
         spec_json=script_json(COMPARISON.page_spec()), config_json=script_json({"mode": mode, "hit": hit_id}),
         trials_b64="${trials}" if mode == "batch" else encode_trials(trials),

@@ -1,21 +1,40 @@
 """The local study server (``evalkit study serve``): the HIT pages and the run's videos on this
 machine for an in-lab study, pseudonymous participants, answers in SQLite (WAL, one transaction per
 submission, a resubmission stored once), exported in the results format.
+
+The HTTP side is Starlette on uvicorn (asyncio, h11): one event loop holds every connection, the
+database work runs on a bounded thread pool, and the limits a lab can rely on are set here:
+
+- at most ``max_connections`` open connections (default 500); a request beyond that gets a clean
+  ``503 Service Unavailable`` with ``Connection: close`` and nothing stored, so the page can be sent again;
+- a request head must arrive within :data:`HEAD_TIMEOUT` seconds and its body within
+  :data:`BODY_TIMEOUT` (else ``408`` and the connection closed); an idle keep-alive connection is
+  closed after :data:`KEEP_ALIVE` seconds;
+- a body over :data:`MAX_BODY` bytes gets ``413`` and the connection closed, unread;
+- an assignment belongs to the participant it was given to (their cookie) and carries a random token
+  in its page's form: a submission without both is refused with ``403`` and stores nothing; a
+  ``POST`` whose ``Origin`` is another site is refused too;
+- open assignments count toward ``[study] workers`` per HIT, and one not submitted within
+  ``[study] assignment_timeout`` is released (its slot goes to the next participant).
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
-import mimetypes
+import hmac
+import logging
 import re
 import secrets
+import socket
 import sqlite3
 import threading
-from datetime import UTC, datetime
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
-from urllib.parse import parse_qs, unquote, urlsplit
+from urllib.parse import parse_qs
 
 from evalkit.errors import EvalkitError
 from evalkit.run import RunFolder
@@ -25,11 +44,12 @@ from study.pages import Media, environment, render_hit
 from study.results import LOCAL_MARK, write_batch_csv
 from study.trial import COMPARISON
 
-SCHEMA = """
+SCHEMA_VERSION = 2
+SCHEMA = ("""
 CREATE TABLE IF NOT EXISTS participants (
     participant_id TEXT PRIMARY KEY,
     created TEXT NOT NULL
-);
+)""", """
 CREATE TABLE IF NOT EXISTS assignments (
     assignment_id TEXT PRIMARY KEY,
     hit_id TEXT NOT NULL,
@@ -37,32 +57,85 @@ CREATE TABLE IF NOT EXISTS assignments (
     accept_time TEXT NOT NULL,
     submit_time TEXT,
     responses TEXT,
-    status TEXT NOT NULL CHECK (status IN ('open', 'Submitted')),
+    status TEXT NOT NULL CHECK (status IN ('open', 'Submitted', 'released')),
+    token TEXT NOT NULL,
+    released_time TEXT,
     UNIQUE (hit_id, participant_id)
-);
-"""
+)""", "CREATE INDEX IF NOT EXISTS assignments_status ON assignments (status, hit_id)")
 MEDIA_TYPES = {".mp4": "video/mp4", ".webm": "video/webm", ".png": "image/png", ".gif": "image/gif",
                ".webp": "image/webp", ".jpg": "image/jpeg"}  # fmt: skip
-MAX_BODY = 1 << 20
 COOKIE = "evalkit_participant"
+MAX_BODY = 1 << 20  # bytes of a submission; 30 answers take about 2 KB
+MAX_CONNECTIONS = 500  # open connections served at once; more get 503
+MAX_HEAD = 64 * 1024  # bytes of a request line and headers; more get 400 from the HTTP layer
+MAX_PATH = 1024  # characters of a media path (names in renders/ are far shorter); longer is 404
+HEAD_TIMEOUT = 10.0  # seconds for a request line and headers to arrive
+BODY_TIMEOUT = 30.0  # seconds for a body to arrive
+KEEP_ALIVE = 5  # seconds an idle connection is kept
+THREADS = 16  # threads for the database and page work
+TOKEN_MARK = "evalkit-assignment-token-here"  # in a cached page, replaced by the assignment's token
+_PARTICIPANT = re.compile(r"P-[0-9a-f]{16}")
+_ASSIGNMENT = re.compile(r"L[0-9a-f]{20}")
 
 
-def _now() -> str:
-    return datetime.now(UTC).isoformat(timespec="seconds")
+def _iso(dt: datetime) -> str:
+    return dt.astimezone(UTC).isoformat(timespec="seconds")
+
+
+def _utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+@dataclass(frozen=True)
+class Ticket:
+    """An open assignment as its participant sees it: the HIT, the id and the form's token."""
+
+    assignment_id: str
+    hit_id: str
+    token: str
 
 
 class StudyDB:
-    """The answers of a local study in SQLite (WAL mode)."""
+    """The answers of a local study in SQLite (WAL mode). ``clock`` gives the current time (aware)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, *, timeout: float = 3600, clock: Callable[[], datetime] = _utcnow):
         self.path = Path(path)
+        self.timeout = timedelta(seconds=timeout)
+        self.clock = clock
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with contextlib.closing(self.connect()) as con:
-            con.execute("PRAGMA journal_mode=WAL")
-            con.executescript(SCHEMA)
+        try:
+            with contextlib.closing(self.connect()) as con:
+                con.execute("PRAGMA journal_mode=WAL")
+                self._migrate(con)
+                for statement in SCHEMA:
+                    con.execute(statement)
+                con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        except sqlite3.DatabaseError as exc:
+            raise EvalkitError(f"{self.path}: not a study database ({exc})") from None
+
+    def _migrate(self, con: sqlite3.Connection) -> None:
+        """Databases of the first schema (no tokens, no released state): copied into the new table,
+        each open assignment given a token (its participant gets it with their next page)."""
+        cols = [r[1] for r in con.execute("PRAGMA table_info(assignments)")]
+        if not cols or "token" in cols:
+            return
+        con.execute("BEGIN IMMEDIATE")
+        try:
+            con.execute("ALTER TABLE assignments RENAME TO assignments_v1")
+            con.execute(SCHEMA[1])
+            rows = con.execute("SELECT assignment_id, hit_id, participant_id, accept_time, submit_time, responses, "
+                               "status FROM assignments_v1").fetchall()  # fmt: skip
+            for row in rows:
+                con.execute("INSERT INTO assignments VALUES (?, ?, ?, ?, ?, ?, ?, ?, NULL)",
+                            (*row, secrets.token_hex(16)))  # fmt: skip
+            con.execute("DROP TABLE assignments_v1")
+        except BaseException:
+            con.execute("ROLLBACK")
+            raise
+        con.execute("COMMIT")
 
     def connect(self) -> sqlite3.Connection:
-        con = sqlite3.connect(self.path, timeout=30, isolation_level=None)  # transactions are explicit
+        con = sqlite3.connect(self.path, timeout=60, isolation_level=None)  # transactions are explicit
         con.execute("PRAGMA foreign_keys=ON")
         return con
 
@@ -79,35 +152,43 @@ class StudyDB:
         finally:
             con.close()
 
+    def _release_expired(self, con: sqlite3.Connection) -> None:
+        now = self.clock()
+        con.execute("UPDATE assignments SET status = 'released', released_time = ? "
+                    "WHERE status = 'open' AND accept_time < ?", (_iso(now), _iso(now - self.timeout)))  # fmt: skip
+
     def new_participant(self) -> str:
         pid = f"P-{secrets.token_hex(8)}"
         with self.transaction() as con:
-            con.execute("INSERT INTO participants VALUES (?, ?)", (pid, _now()))
+            con.execute("INSERT INTO participants VALUES (?, ?)", (pid, _iso(self.clock())))
         return pid
 
     def has_participant(self, pid: str) -> bool:
         with contextlib.closing(self.connect()) as con:
             return con.execute("SELECT 1 FROM participants WHERE participant_id = ?", (pid,)).fetchone() is not None
 
-    def assign(self, pid: str, hit_ids: list[str], workers: int) -> tuple[str, str] | None:
-        """The participant's open assignment, or a new one on the HIT with the fewest answers they
-        have not taken; ``None`` when every HIT has its ``workers`` answers or they did them all."""
+    def assign(self, pid: str, hit_ids: list[str], workers: int) -> Ticket | None:
+        """The participant's open assignment, or a new one on the HIT with the fewest answers among
+        those they have not taken; ``None`` when every HIT has its ``workers`` assignments submitted
+        or open (open ones hold their slot until submitted or released) or they did them all."""
         with self.transaction() as con:
-            row = con.execute("SELECT assignment_id, hit_id FROM assignments "
+            self._release_expired(con)
+            row = con.execute("SELECT assignment_id, hit_id, token FROM assignments "
                               "WHERE participant_id = ? AND status = 'open'", (pid,)).fetchone()  # fmt: skip
             if row:
-                return row[0], row[1]
+                return Ticket(*row)
             taken = {r[0] for r in con.execute("SELECT hit_id FROM assignments WHERE participant_id = ?", (pid,))}
-            load = dict(con.execute("SELECT hit_id, COUNT(*) FROM assignments GROUP BY hit_id").fetchall())
-            done = dict(con.execute("SELECT hit_id, COUNT(*) FROM assignments WHERE status = 'Submitted' "
+            load = dict(con.execute("SELECT hit_id, COUNT(*) FROM assignments WHERE status != 'released' "
                                     "GROUP BY hit_id").fetchall())  # fmt: skip
-            options = [h for h in hit_ids if h not in taken and done.get(h, 0) < workers]
+            options = [h for h in hit_ids if h not in taken and load.get(h, 0) < workers]
             if not options:
                 return None
-            hit = min(options, key=lambda h: (load.get(h, 0), hit_ids.index(h)))
-            aid = f"L{secrets.token_hex(10)}"
-            con.execute("INSERT INTO assignments VALUES (?, ?, ?, ?, NULL, NULL, 'open')", (aid, hit, pid, _now()))
-            return aid, hit
+            order = {h: i for i, h in enumerate(hit_ids)}
+            hit = min(options, key=lambda h: (load.get(h, 0), order[h]))
+            ticket = Ticket(f"L{secrets.token_hex(10)}", hit, secrets.token_hex(16))
+            con.execute("INSERT INTO assignments VALUES (?, ?, ?, ?, NULL, NULL, 'open', ?, NULL)",
+                        (ticket.assignment_id, hit, pid, _iso(self.clock()), ticket.token))  # fmt: skip
+            return ticket
 
     def assignment(self, aid: str) -> dict[str, Any] | None:
         with contextlib.closing(self.connect()) as con:
@@ -115,17 +196,30 @@ class StudyDB:
             row = con.execute("SELECT * FROM assignments WHERE assignment_id = ?", (aid,)).fetchone()
             return dict(row) if row else None
 
-    def submit(self, aid: str, responses: str) -> str:
-        """Store the answers of an open assignment: ``"stored"``, or ``"already"`` when this
-        assignment was submitted before (the first submission stands)."""
+    def submit(self, aid: str, pid: str | None, token: str, responses: str, workers: int) -> str:
+        """Store the answers of an assignment for its participant, in one transaction. Returns
+        ``"stored"``; ``"already"`` when it was submitted before (the first submission stands);
+        ``"unknown"`` (no such assignment); ``"foreign"`` (another participant's, or the wrong token:
+        nothing stored); ``"expired"`` (released, and its HIT has since filled up)."""
         with self.transaction() as con:
-            row = con.execute("SELECT status FROM assignments WHERE assignment_id = ?", (aid,)).fetchone()
+            self._release_expired(con)
+            row = con.execute("SELECT status, participant_id, token, hit_id FROM assignments "
+                              "WHERE assignment_id = ?", (aid,)).fetchone()  # fmt: skip
             if row is None:
-                raise KeyError(aid)
-            if row[0] == "Submitted":
+                return "unknown"
+            status, owner, want, hit = row
+            if pid != owner or not hmac.compare_digest(token.encode(), want.encode()):
+                return "foreign"
+            if status == "Submitted":
                 return "already"
-            con.execute("UPDATE assignments SET responses = ?, submit_time = ?, status = 'Submitted' "
-                        "WHERE assignment_id = ? AND status = 'open'", (responses, _now(), aid))  # fmt: skip
+            if status == "released":  # a late submission keeps its answers while the HIT has room
+                used = con.execute("SELECT COUNT(*) FROM assignments WHERE hit_id = ? AND status != 'released'",
+                                   (hit,)).fetchone()[0]  # fmt: skip
+                if used >= workers:
+                    return "expired"
+            con.execute("UPDATE assignments SET responses = ?, submit_time = ?, status = 'Submitted', "
+                        "released_time = NULL WHERE assignment_id = ?",
+                        (responses, _iso(self.clock()), aid))  # fmt: skip
             return "stored"
 
     def submitted(self) -> list[dict[str, Any]]:
@@ -135,11 +229,13 @@ class StudyDB:
                                                  "ORDER BY submit_time, assignment_id")]  # fmt: skip
 
     def counts(self) -> dict[str, int]:
-        with contextlib.closing(self.connect()) as con:
+        """Participants and assignments open, submitted and released (expired ones released first)."""
+        with self.transaction() as con:
+            self._release_expired(con)
             p = con.execute("SELECT COUNT(*) FROM participants").fetchone()[0]
-            s = con.execute("SELECT COUNT(*) FROM assignments WHERE status = 'Submitted'").fetchone()[0]
-            o = con.execute("SELECT COUNT(*) FROM assignments WHERE status = 'open'").fetchone()[0]
-        return {"participants": p, "submitted": s, "open": o}
+            by = dict(con.execute("SELECT status, COUNT(*) FROM assignments GROUP BY status").fetchall())
+        return {"participants": p, "open": by.get("open", 0), "submitted": by.get("Submitted", 0),
+                "released": by.get("released", 0)}  # fmt: skip
 
 
 def db_path(run: RunFolder) -> Path:
@@ -169,59 +265,140 @@ def export(run: RunFolder, cfg: StudyConfig, out: Path, db: Path | None = None) 
 # HTTP
 
 
+def _protocol_class(head_timeout: float):
+    """uvicorn's h11 protocol with a deadline for each request head: a client that opens a
+    connection and sends its request line and headers a byte at a time is cut off after
+    ``head_timeout`` seconds (uvicorn itself only times out idle keep-alive connections)."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class HeadTimeoutProtocol(H11Protocol):
+
+        def _arm_head_timer(self) -> None:
+            cycle = self.cycle
+            timer = getattr(self, "_head_timer", None)
+            if timer is not None:
+                timer.cancel()
+
+            def expire() -> None:
+                if self.cycle is cycle and not self.transport.is_closing():  # no new request head arrived
+                    if cycle is None or cycle.response_complete:
+                        self.transport.write(b"HTTP/1.1 408 Request Timeout\r\ncontent-length: 0\r\n"
+                                             b"connection: close\r\n\r\n")  # fmt: skip
+                    self.transport.close()
+
+            self._head_timer = self.loop.call_later(head_timeout, expire)
+
+        def connection_made(self, transport) -> None:
+            super().connection_made(transport)
+            self._arm_head_timer()
+
+        def on_response_complete(self) -> None:
+            self._arm_head_timer()
+            super().on_response_complete()
+
+        def connection_lost(self, exc) -> None:
+            timer = getattr(self, "_head_timer", None)
+            if timer is not None:
+                timer.cancel()
+            super().connection_lost(exc)
+
+    return HeadTimeoutProtocol
+
+
 class StudyServer:
     """The study on ``http://host:port/``; ``port=0`` picks a free port (see :attr:`url`).
 
     Each browser gets a random participant id (a cookie) and is never asked for a name; it is sent
-    to the HIT with the fewest answers among those it has not done, so every pair collects its
+    to the HIT with the fewest assignments among those it has not done, so every pair collects its
     workers evenly. Videos come from ``renders/`` with byte ranges (browsers seek and loop with them)."""
 
     def __init__(self, run: RunFolder, cfg: StudyConfig, *, host: str = "127.0.0.1", port: int = 8000,
-                 db: Path | None = None, quiet: bool = False):  # fmt: skip
+                 db: Path | None = None, quiet: bool = False, max_connections: int = MAX_CONNECTIONS,
+                 threads: int = THREADS, head_timeout: float = HEAD_TIMEOUT, body_timeout: float = BODY_TIMEOUT,
+                 clock: Callable[[], datetime] = _utcnow):  # fmt: skip
         from study.build import manifest_path
 
         self.run, self.cfg, self.quiet = run, cfg, quiet
+        self.max_connections, self.threads = max_connections, threads
+        self.head_timeout, self.body_timeout = head_timeout, body_timeout
         self.manifest: list[Comparison] = read_manifest(manifest_path(run))
         self.hits: dict[str, list[Comparison]] = {}
         for c in self.manifest:
             self.hits.setdefault(c.hit_id, []).append(c)
         self.hit_ids = list(self.hits)
-        self.db = StudyDB(db or db_path(run))
+        self.db = StudyDB(db or db_path(run), timeout=cfg.assignment_timeout, clock=clock)
         self.media = Media(run, "/media")
         self.renders = run.renders_dir.resolve()
-        self._pages: dict[str, bytes] = {}
+        self._pages: dict[str, str] = {}
         self._lock = threading.Lock()
-        handler = type("Handler", (_Handler,), {"study": self})
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        self.socket = socket.socket(family, socket.SOCK_STREAM)
+        self.socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            self.httpd = ThreadingHTTPServer((host, port), handler)
-        except OSError as exc:
-            raise EvalkitError(f"cannot listen on {host}:{port}: {exc.strerror}") from None
-        self.httpd.daemon_threads = True
+            self.socket.bind((host, port))
+        except (OSError, OverflowError) as exc:
+            self.socket.close()
+            raise EvalkitError(f"cannot listen on {host}:{port}: {getattr(exc, 'strerror', None) or exc}") from None
+        self.socket.listen(2048)
+        self.app = _make_app(self)
+        self._server = None
+        self._thread: threading.Thread | None = None
 
     @property
     def url(self) -> str:
-        host, port = self.httpd.server_address[:2]
-        return f"http://{host}:{port}"
+        host, port = self.socket.getsockname()[:2]
+        return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
 
-    def page(self, hit_id: str) -> bytes:
+    def page(self, hit_id: str, token: str = "") -> bytes:
+        """The HIT's page; ``token`` (an open assignment's) goes into its form."""
         with self._lock:
             if hit_id not in self._pages:
-                text = render_hit(self.hits[hit_id], self.media, self.cfg, mode="local", submit_url="/submit")
-                self._pages[hit_id] = text.encode("utf-8")
-            return self._pages[hit_id]
+                self._pages[hit_id] = render_hit(self.hits[hit_id], self.media, self.cfg, mode="local",
+                                                 submit_url="/submit", token=TOKEN_MARK)  # fmt: skip
+            text = self._pages[hit_id]
+        return text.replace(TOKEN_MARK, token).encode("utf-8")
+
+    def _uvicorn(self):
+        import uvicorn
+
+        # limit_concurrency counts the connection asking too: one more than the connections served
+        config = uvicorn.Config(self.app, http=_protocol_class(self.head_timeout), lifespan="off", ws="none",
+                                limit_concurrency=self.max_connections + 1, backlog=2048,
+                                timeout_keep_alive=KEEP_ALIVE, h11_max_incomplete_event_size=MAX_HEAD,
+                                log_level="warning" if self.quiet else "info", access_log=not self.quiet,
+                                log_config=None if self.quiet else uvicorn.config.LOGGING_CONFIG,
+                                server_header=False, timeout_graceful_shutdown=5)  # fmt: skip
+        return uvicorn.Server(config)
 
     def serve_forever(self) -> None:
-        self.httpd.serve_forever(poll_interval=0.2)
+        """Serve until Ctrl-C (or :meth:`shutdown` from another thread)."""
+        self._server = self._uvicorn()
+        try:
+            self._server.run(sockets=[self.socket])
+        finally:
+            self.socket.close()
 
     def start(self) -> threading.Thread:
         """Serve in a background thread (tests, notebooks); stop with :meth:`shutdown`."""
-        t = threading.Thread(target=self.serve_forever, name="evalkit-study-server", daemon=True)
-        t.start()
-        return t
+        import time
+
+        self._server = self._uvicorn()
+        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self.socket]},
+                                        name="evalkit-study-server", daemon=True)  # fmt: skip
+        self._thread.start()
+        deadline = time.monotonic() + 30
+        while not self._server.started and self._thread.is_alive() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if not self._server.started:
+            raise EvalkitError(f"the study server on {self.url} did not start")
+        return self._thread
 
     def shutdown(self) -> None:
-        self.httpd.shutdown()
-        self.httpd.server_close()
+        if self._server is not None:
+            self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(30)
+        self.socket.close()
 
 
 _MESSAGE = environment().from_string("""<!DOCTYPE html>
@@ -237,154 +414,195 @@ background:#2f6fde;color:#fff;text-decoration:none;font-weight:600}</style></hea
 """)
 
 
-class _Handler(BaseHTTPRequestHandler):
-    study: StudyServer
-    server_version = "evalkit-study"
-    protocol_version = "HTTP/1.1"
+class _Refused(Exception):
+    """A request answered with a message page (status, heading, text) and, when ``close``, the
+    connection closed after it (its body may be unread)."""
 
-    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (the base class's name)
-        if not self.study.quiet:
-            super().log_message(format, *args)
+    def __init__(self, status: int, heading: str, text: str, *, close: bool = False):
+        super().__init__(text)
+        self.status, self.heading, self.text, self.close = status, heading, text, close
 
-    # -- helpers
-    def _send(self, status: int, body: bytes, ctype: str = "text/html; charset=utf-8",
-              headers: dict[str, str] | None = None) -> None:  # fmt: skip
-        self.send_response(status)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Content-Length", str(len(body)))
-        self.send_header("Cache-Control", "no-store")
-        for k, v in (headers or {}).items():
-            self.send_header(k, v)
-        self.end_headers()
-        if self.command != "HEAD":
-            self.wfile.write(body)
 
-    def _message(self, status: int, heading: str, text: str, link: str = "", link_text: str = "",
-                 headers: dict[str, str] | None = None) -> None:  # fmt: skip
-        body = _MESSAGE.render(title=self.study.cfg.title, heading=heading, text=text, link=link, link_text=link_text)
-        self._send(status, body.encode("utf-8"), headers=headers)
+def _make_app(study: StudyServer):
+    import anyio
+    from starlette.applications import Starlette
+    from starlette.requests import Request
+    from starlette.responses import FileResponse, HTMLResponse, RedirectResponse, Response
+    from starlette.routing import Route
 
-    def _participant(self) -> str | None:
-        for part in (self.headers.get("Cookie") or "").split(";"):
-            name, _, value = part.strip().partition("=")
-            if name == COOKIE and re.fullmatch(r"P-[0-9a-f]{16}", value) and self.study.db.has_participant(value):
-                return value
+    limiter: list[anyio.CapacityLimiter] = []
+
+    async def blocking(fn, *args):
+        if not limiter:  # made inside the event loop, once
+            limiter.append(anyio.CapacityLimiter(study.threads))
+        return await anyio.to_thread.run_sync(fn, *args, limiter=limiter[0])
+
+    def message(status: int, heading: str, text: str, link: str = "", link_text: str = "", *,
+                close: bool = False, headers: dict[str, str] | None = None) -> HTMLResponse:  # fmt: skip
+        body = _MESSAGE.render(title=study.cfg.title, heading=heading, text=text, link=link, link_text=link_text)
+        h = {"Cache-Control": "no-store"} | (headers or {})
+        if close:
+            h["Connection"] = "close"
+        return HTMLResponse(body, status_code=status, headers=h)
+
+    async def participant(request: Request) -> str | None:
+        value = request.cookies.get(COOKIE, "")
+        if _PARTICIPANT.fullmatch(value) and await blocking(study.db.has_participant, value):
+            return value
         return None
 
-    # -- routes
-    def do_HEAD(self) -> None:
-        self.do_GET()
+    async def index(request: Request) -> Response:
+        n = len(study.hits[study.hit_ids[0]])
+        return message(200, study.cfg.title, f"Thank you for taking part. You will compare pairs of furnished rooms "
+                       f"({n} comparisons, a few minutes). No name or contact details are asked for.",
+                       "/start", "Begin")  # fmt: skip
 
-    def do_GET(self) -> None:
-        url = urlsplit(self.path)
-        path = unquote(url.path)
-        if path == "/":
-            n = len(self.study.hits[self.study.hit_ids[0]])
-            return self._message(200, self.study.cfg.title,
-                                 f"Thank you for taking part. You will compare pairs of furnished rooms ({n} "
-                                 "comparisons, a few minutes). No name or contact details are asked for.",
-                                 "/start", "Begin")  # fmt: skip
-        if path == "/start":
-            return self._start()
-        if path.startswith("/hit/"):
-            hit = path[len("/hit/") :]
-            if hit not in self.study.hits:
-                return self._message(404, "Not found", "There is no such HIT in this study.")
-            return self._send(200, self.study.page(hit))
-        if path.startswith("/media/"):
-            return self._media(path[len("/media/") :])
-        if path == "/favicon.ico":
-            return self._send(204, b"", "image/x-icon")
-        if path == "/status":
-            c = self.study.db.counts()
-            need = len(self.study.hit_ids) * self.study.cfg.workers
-            return self._message(200, "Study status", f"{c['submitted']} of {need} assignments submitted, "
-                                 f"{c['open']} in progress, {c['participants']} participants.")  # fmt: skip
-        return self._message(404, "Not found", "There is nothing at this address.")
-
-    def _start(self) -> None:
-        pid = self._participant()
+    async def start(request: Request) -> Response:
+        pid = await participant(request)
         headers = {}
         if pid is None:
-            pid = self.study.db.new_participant()
+            pid = await blocking(study.db.new_participant)
             headers["Set-Cookie"] = f"{COOKIE}={pid}; Path=/; HttpOnly; SameSite=Lax"
-        got = self.study.db.assign(pid, self.study.hit_ids, self.study.cfg.workers)
-        if got is None:
-            return self._message(200, "All done", "There are no more comparisons for you in this study. Thank you!",
-                                 headers=headers)  # fmt: skip
-        aid, hit = got
-        headers["Location"] = f"/hit/{hit}?assignmentId={aid}"
-        self._send(303, b"", headers=headers)
+        ticket = await blocking(study.db.assign, pid, study.hit_ids, study.cfg.workers)
+        if ticket is None:
+            return message(200, "All done", "There are no more comparisons for you in this study. Thank you!",
+                           headers=headers)  # fmt: skip
+        response = RedirectResponse(f"/hit/{ticket.hit_id}?assignmentId={ticket.assignment_id}", status_code=303,
+                                    headers={"Cache-Control": "no-store"})  # fmt: skip
+        if "Set-Cookie" in headers:
+            response.headers["Set-Cookie"] = headers["Set-Cookie"]
+        return response
 
-    def _media(self, rel: str) -> None:
-        target = (self.study.renders / rel).resolve()
-        if not target.is_relative_to(self.study.renders) or not target.is_file():
-            return self._message(404, "Not found", "No such file.")
-        ctype = MEDIA_TYPES.get(target.suffix.lower()) or mimetypes.guess_type(target.name)[0]
-        ctype = ctype or "application/octet-stream"
-        size = target.stat().st_size
-        start, end = 0, size - 1
-        status = 200
-        rng = self.headers.get("Range")
-        if rng:
-            m = re.fullmatch(r"bytes=(\d*)-(\d*)", rng.strip())
-            if not m or (not m.group(1) and not m.group(2)):
-                return self._send(416, b"", headers={"Content-Range": f"bytes */{size}"})
-            if m.group(1):
-                start = int(m.group(1))
-                end = min(int(m.group(2)), size - 1) if m.group(2) else size - 1
-            else:  # the last N bytes
-                start = max(0, size - int(m.group(2)))
-            if start > end or start >= size:
-                return self._send(416, b"", headers={"Content-Range": f"bytes */{size}"})
-            status = 206
-        self.send_response(status)
-        self.send_header("Content-Type", ctype)
-        self.send_header("Accept-Ranges", "bytes")
-        self.send_header("Content-Length", str(end - start + 1))
-        self.send_header("Cache-Control", "max-age=3600")
-        if status == 206:
-            self.send_header("Content-Range", f"bytes {start}-{end}/{size}")
-        self.end_headers()
-        if self.command == "HEAD":
-            return
-        with open(target, "rb") as fh:
-            fh.seek(start)
-            left = end - start + 1
-            try:
-                while left > 0:
-                    chunk = fh.read(min(1 << 16, left))
-                    if not chunk:
-                        break
-                    self.wfile.write(chunk)
-                    left -= len(chunk)
-            except (BrokenPipeError, ConnectionResetError):  # the browser cancelled a range it no longer needs
-                pass
+    async def hit(request: Request) -> Response:
+        hit_id = request.path_params["hit"]
+        if hit_id not in study.hits:
+            return message(404, "Not found", "There is no such HIT in this study.")
+        aid = request.query_params.get("assignmentId", "")
+        token = ""
+        if aid and aid != "ASSIGNMENT_ID_NOT_AVAILABLE":  # without one the page is a preview
+            a = await blocking(study.db.assignment, aid) if _ASSIGNMENT.fullmatch(aid) else None
+            if a is None or a["hit_id"] != hit_id:
+                return message(404, "Not found", "There is no such assignment in this study.", "/start", "Begin")
+            if a["participant_id"] != await participant(request):
+                return message(403, "Not yours", "This set of comparisons was given to another participant. "
+                               "Start your own below.", "/start", "Begin")  # fmt: skip
+            if a["status"] == "Submitted":
+                return message(200, "Already done", "Your answers to this set are saved.", "/start", "Another set")
+            token = a["token"]
+        page = await blocking(study.page, hit_id, token)
+        return Response(page, media_type="text/html; charset=utf-8", headers={"Cache-Control": "no-store"})
 
-    def do_POST(self) -> None:
-        if urlsplit(self.path).path != "/submit":
-            return self._message(404, "Not found", "There is nothing at this address.")
+    async def media(request: Request) -> Response:
+        rel = request.path_params["path"]
+        target = await blocking(_media_file, study.renders, rel)
+        if target is None:
+            return message(404, "Not found", "No such file.")
+        ctype = MEDIA_TYPES.get(target.suffix.lower())
+        return FileResponse(target, media_type=ctype, headers={"Cache-Control": "max-age=3600"})
+
+    async def favicon(request: Request) -> Response:
+        return Response(b"", status_code=204, media_type="image/x-icon")
+
+    async def status(request: Request) -> Response:
+        c = await blocking(study.db.counts)
+        need = len(study.hit_ids) * study.cfg.workers
+        return message(200, "Study status", f"{c['submitted']} of {need} assignments submitted, {c['open']} open "
+                       f"(in progress), {c['released']} released (not submitted within "
+                       f"{study.cfg.assignment_timeout} s), {c['participants']} participants.")  # fmt: skip
+
+    async def submit(request: Request) -> Response:
         try:
-            length = int(self.headers.get("Content-Length") or 0)
-        except ValueError:
-            length = -1
-        if length < 0 or length > MAX_BODY:
-            return self._message(413, "Too large", "The submission is larger than this study accepts.")
-        form = parse_qs(self.rfile.read(length).decode("utf-8", "replace"), keep_blank_values=True)
-        aid = (form.get("assignmentId") or [""])[0]
-        text = (form.get("responses") or [""])[0]
-        a = self.study.db.assignment(aid)
+            return await _submit(request)
+        except _Refused as r:
+            return message(r.status, r.heading, r.text, close=r.close)
+
+    async def _body(request: Request) -> bytes:
+        length = request.headers.get("content-length")
+        if length is not None and (not length.isdigit() or int(length) > MAX_BODY):
+            raise _Refused(413, "Too large", "The submission is larger than this study accepts.", close=True)
+        chunks, size = [], 0
+        try:
+            async with asyncio.timeout(study.body_timeout):
+                async for chunk in request.stream():
+                    size += len(chunk)
+                    if size > MAX_BODY:
+                        raise _Refused(413, "Too large", "The submission is larger than this study accepts.",
+                                       close=True)  # fmt: skip
+                    chunks.append(chunk)
+        except TimeoutError:
+            raise _Refused(408, "Too slow", "The submission did not arrive in time; please send it again.",
+                           close=True) from None  # fmt: skip
+        return b"".join(chunks)
+
+    async def _submit(request: Request) -> Response:
+        origin = request.headers.get("origin")
+        if origin is not None and origin != f"{request.url.scheme}://{request.headers.get('host', '')}":
+            raise _Refused(403, "Not accepted", "This form was sent from another site.", close=True)
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype not in ("application/x-www-form-urlencoded", ""):
+            raise _Refused(415, "Not accepted", "Submissions are sent as an HTML form.", close=True)
+        body = await _body(request)
+        try:
+            form = parse_qs(body.decode("utf-8"), keep_blank_values=True, errors="strict", max_num_fields=10)
+        except (UnicodeDecodeError, ValueError):
+            raise _Refused(400, "Not accepted", "The submission is not a readable form.") from None
+        aid, token, text = ((form.get(k) or [""])[0] for k in ("assignmentId", "token", "responses"))
+        if any("\x00" in v for v in (aid, token, text)):
+            raise _Refused(400, "Not accepted", "The submission holds a NUL character.")
+        if not aid or aid == "ASSIGNMENT_ID_NOT_AVAILABLE":
+            raise _Refused(400, "Not accepted", "Nothing to submit: this page was not started as an assignment "
+                           "(begin at the study's start page).")  # fmt: skip
+        a = await blocking(study.db.assignment, aid) if _ASSIGNMENT.fullmatch(aid) else None
         if a is None:
-            return self._message(400, "Not accepted", "This page was not started from the study server.")
+            raise _Refused(400, "Not accepted", "This page was not started from the study server.")
         try:
             records = COMPARISON.parse_responses(text)
         except ValueError as exc:
-            return self._message(400, "Not accepted", f"The answers could not be read: {exc}")
-        want = {c.cid for c in self.study.hits[a["hit_id"]]}
+            raise _Refused(400, "Not accepted", f"The answers could not be read: {exc}") from None
+        want = {c.cid for c in study.hits[a["hit_id"]]}
         if {r["cid"] for r in records} != want:
-            return self._message(400, "Not accepted", "The answers do not match the comparisons of this page.")
-        state = self.study.db.submit(aid, text)
+            raise _Refused(400, "Not accepted", "The answers do not match the comparisons of this page.")
+        pid = await participant(request)
+        state = await blocking(study.db.submit, aid, pid, token, text, study.cfg.workers)
+        if state == "foreign":
+            raise _Refused(403, "Not accepted", "This assignment belongs to another participant; nothing was saved.")
+        if state == "expired":
+            raise _Refused(410, "Time ran out", "This assignment was not submitted in time and its place went to "
+                           "another participant; nothing was saved.")  # fmt: skip
+        if state == "unknown":
+            raise _Refused(400, "Not accepted", "This page was not started from the study server.")
         what = "Your answers are saved." if state == "stored" else "Your answers were already saved."
-        self._message(200, "Thank you!", f"{what} You may take another set of comparisons or close this window.",
-                      "/start", "Another set")  # fmt: skip
+        return message(200, "Thank you!", f"{what} You may take another set of comparisons or close this window.",
+                       "/start", "Another set")  # fmt: skip
 
+    async def not_found(request: Request, exc: Exception) -> Response:
+        return message(404, "Not found", "There is nothing at this address.")
+
+    async def not_allowed(request: Request, exc: Exception) -> Response:
+        return message(405, "Not allowed", "This address does not take that kind of request.", close=True)
+
+    async def failed(request: Request, exc: Exception) -> Response:
+        logging.getLogger("evalkit.study").exception("request failed: %s", request.url.path)
+        return message(500, "Server error", "Something went wrong on the study server; please tell the researcher.")
+
+    routes = [Route("/", index), Route("/start", start), Route("/hit/{hit}", hit),
+              Route("/media/{path:path}", media), Route("/favicon.ico", favicon), Route("/status", status),
+              Route("/submit", submit, methods=["POST"])]  # fmt: skip
+    return Starlette(routes=routes, exception_handlers={404: not_found, 405: not_allowed, 500: failed})
+
+
+def _media_file(renders: Path, rel: str) -> Path | None:
+    """The file ``rel`` names inside ``renders/``, or ``None``: a NUL, an over-long name, ``..``,
+    a link leading outside, or anything the file system refuses is simply not found."""
+    if not rel or len(rel) > MAX_PATH or "\x00" in rel or "\\" in rel:
+        return None
+    parts = rel.split("/")
+    if any(p in ("", ".", "..") or len(p.encode("utf-8", "replace")) > 255 for p in parts):
+        return None
+    try:
+        target = (renders / rel).resolve()
+        if not target.is_relative_to(renders) or not target.is_file():
+            return None
+    except (OSError, ValueError):
+        return None
+    return target

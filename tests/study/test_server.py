@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import http.cookiejar
 import json
+import re
 import sqlite3
 import threading
 import urllib.error
@@ -53,20 +54,33 @@ def _start(server, opener):
     return url.path.rsplit("/", 1)[1], urllib.parse.parse_qs(url.query)["assignmentId"][0]
 
 
-def _answers(server, hit, oriented=3):
+TOKEN = re.compile(r'name="token" id="token" value="([0-9a-f]*)"')
+
+
+def _token(server, opener, hit, aid):
+    """The token in the form of the participant's page (what the browser posts back)."""
+    with opener.open(f"{server.url}/hit/{hit}?assignmentId={aid}") as resp:
+        return TOKEN.search(resp.read().decode()).group(1)
+
+
+def _answers(server, hit, oriented=3, rt_ms=12000):
     """Answers of an attentive participant: the generated scene ``oriented`` on the 1..7 scale turned
     towards it, the random sentinel much worse than the ground truth."""
     def choice(c):
         o = 1 if c.sentinel else oriented
         return o if c.gt_side == "A" else 8 - o
 
-    return json.dumps([{"cid": c.cid, "choice": choice(c), "rt_ms": 12000} for c in server.hits[hit]])
+    return json.dumps([{"cid": c.cid, "choice": choice(c), "rt_ms": rt_ms} for c in server.hits[hit]])
 
 
-def _post(server, opener, aid, responses):
-    body = urllib.parse.urlencode({"assignmentId": aid, "responses": responses}).encode()
+def _post(server, opener, aid, responses, token=None, hit=None, headers=None):
+    """Submit as the participant of ``opener``; ``token=None`` takes the one from their page."""
+    if token is None:
+        a = server.db.assignment(aid)
+        token = _token(server, opener, hit or a["hit_id"], aid) if a else ""
+    body = urllib.parse.urlencode({"assignmentId": aid, "responses": responses, "token": token}).encode()
     try:
-        with opener.open(urllib.request.Request(server.url + "/submit", data=body)) as resp:
+        with opener.open(urllib.request.Request(server.url + "/submit", data=body, headers=headers or {})) as resp:
             return resp.status, resp.read().decode()
     except urllib.error.HTTPError as err:
         return err.code, err.read().decode()
@@ -77,10 +91,11 @@ def test_database_is_wal_and_submissions_are_idempotent(tmp_path):
     with sqlite3.connect(db.path) as con:
         assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     pid = db.new_participant()
-    aid, hit = db.assign(pid, ["h1", "h2"], workers=1)
-    assert hit == "h1" and db.assign(pid, ["h1", "h2"], workers=1) == (aid, "h1")  # the open one again
+    tk = db.assign(pid, ["h1", "h2"], workers=1)
+    assert tk.hit_id == "h1" and db.assign(pid, ["h1", "h2"], workers=1) == tk  # the open one again
     results = []
-    threads = [threading.Thread(target=lambda: results.append(db.submit(aid, "[]"))) for _ in range(8)]
+    threads = [threading.Thread(target=lambda: results.append(db.submit(tk.assignment_id, pid, tk.token, "[]", 1)))
+               for _ in range(8)]  # fmt: skip
     for t in threads:
         t.start()
     for t in threads:
@@ -88,9 +103,9 @@ def test_database_is_wal_and_submissions_are_idempotent(tmp_path):
     assert sorted(results) == ["already"] * 7 + ["stored"]  # racing resubmissions: stored once
     assert len(db.submitted()) == 1
     other = db.new_participant()
-    assert db.assign(other, ["h1", "h2"], workers=1)[1] == "h2"  # h1 has its one worker
-    assert db.assign(pid, ["h1", "h2"], workers=1)[1] == "h2"  # pid did h1: h2 for them too
-    assert db.counts() == {"participants": 2, "submitted": 1, "open": 2}
+    assert db.assign(other, ["h1", "h2"], workers=1).hit_id == "h2"  # h1 has its one worker
+    assert db.assign(db.new_participant(), ["h1", "h2"], workers=1) is None  # h2's one slot is open: held
+    assert db.counts() == {"participants": 3, "submitted": 1, "open": 1, "released": 0}
 
 
 def test_participants_are_spread_over_the_hits(server):
@@ -107,9 +122,10 @@ def test_submission_round_trip_and_export(server, built, tmp_path):
     wrong = json.dumps([{"cid": "hit-999-01", "choice": 4, "rt_ms": 1}])
     assert _post(server, opener, aid, wrong)[0] == 400
     assert _post(server, opener, "Lnotanassignment", _answers(server, hit))[0] == 400
-    status, text = _post(server, opener, aid, _answers(server, hit))
+    token = _token(server, opener, hit, aid)
+    status, text = _post(server, opener, aid, _answers(server, hit), token)
     assert status == 200 and "Your answers are saved." in text
-    status, text = _post(server, opener, aid, _answers(server, hit, oriented=7))  # resubmission: first one stands
+    status, text = _post(server, opener, aid, _answers(server, hit, oriented=7), token)  # the first one stands
     assert status == 200 and "already saved" in text
     rows = server.db.submitted()
     assert len(rows) == 1 and rows[0]["responses"] == _answers(server, hit)
