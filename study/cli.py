@@ -70,8 +70,8 @@ def register(subparsers) -> None:
     s.add_argument("--host", default="127.0.0.1", help="127.0.0.1 (default) or 0.0.0.0 for the lab's network")
     s.add_argument("--port", type=int, default=8000)
     s.add_argument("--db", type=Path, help="SQLite file (default RUN/study/local.sqlite)")
-    s.add_argument("--max-connections", type=positive_int, default=500,
-                   help="connections served at once; more are answered 503 (default 500)")  # fmt: skip
+    s.add_argument("--max-connections", type=positive_int, default=1000,
+                   help="connections served at once; while more are open, requests get 503 (default 1000)")  # fmt: skip
     s.set_defaults(func=cmd_serve)
 
     e = sub.add_parser("export", help="the local server's answers as a results CSV")

@@ -5,8 +5,10 @@ submission, a resubmission stored once), exported in the results format.
 The HTTP side is Starlette on uvicorn (asyncio, h11): one event loop holds every connection, the
 database work runs on a bounded thread pool, and the limits a lab can rely on are set here:
 
-- at most ``max_connections`` open connections (default 500); a request beyond that gets a clean
-  ``503 Service Unavailable`` with ``Connection: close`` and nothing stored, so the page can be sent again;
+- at most ``max_connections`` open connections (default 1000: a participant's browser opens up to six
+  while videos load, and an idle one is closed after :data:`KEEP_ALIVE` seconds); while more are open,
+  every request gets a clean ``503 Service Unavailable`` with ``Connection: close`` and nothing
+  stored, and the HIT page sends its answers again until they are taken;
 - a request head must arrive within :data:`HEAD_TIMEOUT` seconds and its body within
   :data:`BODY_TIMEOUT` (else ``408`` and the connection closed); an idle keep-alive connection is
   closed after :data:`KEEP_ALIVE` seconds;
@@ -66,7 +68,7 @@ MEDIA_TYPES = {".mp4": "video/mp4", ".webm": "video/webm", ".png": "image/png", 
                ".webp": "image/webp", ".jpg": "image/jpeg"}  # fmt: skip
 COOKIE = "evalkit_participant"
 MAX_BODY = 1 << 20  # bytes of a submission; 30 answers take about 2 KB
-MAX_CONNECTIONS = 500  # open connections served at once; more get 503
+MAX_CONNECTIONS = 1000  # open connections served at once (a browser opens up to 6 for videos); more get 503
 MAX_HEAD = 64 * 1024  # bytes of a request line and headers; more get 400 from the HTTP layer
 MAX_PATH = 1024  # characters of a media path (names in renders/ are far shorter); longer is 404
 HEAD_TIMEOUT = 10.0  # seconds for a request line and headers to arrive
@@ -102,6 +104,8 @@ class StudyDB:
         self.path = Path(path)
         self.timeout = timedelta(seconds=timeout)
         self.clock = clock
+        self._write_lock = threading.Lock()
+        self._local = threading.local()
         self.path.parent.mkdir(parents=True, exist_ok=True)
         try:
             with contextlib.closing(self.connect()) as con:
@@ -140,17 +144,29 @@ class StudyDB:
         return con
 
     @contextlib.contextmanager
-    def transaction(self):
-        con = self.connect()
-        try:
+    def _connection(self):
+        """This thread's connection to the database, kept open between calls."""
+        con = getattr(self._local, "con", None)
+        if con is None:
+            con = self._local.con = self.connect()
+        yield con
+
+    @contextlib.contextmanager
+    def transaction(self, *, durable: bool = True):
+        """One write transaction. The threads of this process take turns on a lock (SQLite's own
+        busy wait sleeps in steps of up to 100 ms, which under a crowd costs more than the writes);
+        another process (``study export``) still waits on SQLite's lock. ``durable=False`` skips the
+        sync to disk at commit: for records a crash may lose harmlessly (a participant id, an
+        assignment not yet answered), never for answers."""
+        with self._write_lock, self._connection() as con:
+            con.execute(f"PRAGMA synchronous={'FULL' if durable else 'NORMAL'}")
             con.execute("BEGIN IMMEDIATE")  # one writer at a time: the HIT choice and the insert agree
-            yield con
-            con.execute("COMMIT")
-        except BaseException:
-            con.execute("ROLLBACK")
-            raise
-        finally:
-            con.close()
+            try:
+                yield con
+                con.execute("COMMIT")
+            except BaseException:
+                con.execute("ROLLBACK")
+                raise
 
     def _release_expired(self, con: sqlite3.Connection) -> None:
         now = self.clock()
@@ -159,19 +175,19 @@ class StudyDB:
 
     def new_participant(self) -> str:
         pid = f"P-{secrets.token_hex(8)}"
-        with self.transaction() as con:
+        with self.transaction(durable=False) as con:
             con.execute("INSERT INTO participants VALUES (?, ?)", (pid, _iso(self.clock())))
         return pid
 
     def has_participant(self, pid: str) -> bool:
-        with contextlib.closing(self.connect()) as con:
+        with self._connection() as con:
             return con.execute("SELECT 1 FROM participants WHERE participant_id = ?", (pid,)).fetchone() is not None
 
     def assign(self, pid: str, hit_ids: list[str], workers: int) -> Ticket | None:
         """The participant's open assignment, or a new one on the HIT with the fewest answers among
         those they have not taken; ``None`` when every HIT has its ``workers`` assignments submitted
         or open (open ones hold their slot until submitted or released) or they did them all."""
-        with self.transaction() as con:
+        with self.transaction(durable=False) as con:
             self._release_expired(con)
             row = con.execute("SELECT assignment_id, hit_id, token FROM assignments "
                               "WHERE participant_id = ? AND status = 'open'", (pid,)).fetchone()  # fmt: skip
@@ -191,10 +207,10 @@ class StudyDB:
             return ticket
 
     def assignment(self, aid: str) -> dict[str, Any] | None:
-        with contextlib.closing(self.connect()) as con:
-            con.row_factory = sqlite3.Row
-            row = con.execute("SELECT * FROM assignments WHERE assignment_id = ?", (aid,)).fetchone()
-            return dict(row) if row else None
+        with self._connection() as con:
+            cur = con.execute("SELECT * FROM assignments WHERE assignment_id = ?", (aid,))
+            row = cur.fetchone()
+            return dict(zip([d[0] for d in cur.description], row, strict=True)) if row else None
 
     def submit(self, aid: str, pid: str | None, token: str, responses: str, workers: int) -> str:
         """Store the answers of an assignment for its participant, in one transaction. Returns
@@ -230,7 +246,7 @@ class StudyDB:
 
     def counts(self) -> dict[str, int]:
         """Participants and assignments open, submitted and released (expired ones released first)."""
-        with self.transaction() as con:
+        with self.transaction(durable=False) as con:
             self._release_expired(con)
             p = con.execute("SELECT COUNT(*) FROM participants").fetchone()[0]
             by = dict(con.execute("SELECT status, COUNT(*) FROM assignments GROUP BY status").fetchall())
@@ -326,6 +342,7 @@ class StudyServer:
         for c in self.manifest:
             self.hits.setdefault(c.hit_id, []).append(c)
         self.hit_ids = list(self.hits)
+        _open_files_for(max_connections)
         self.db = StudyDB(db or db_path(run), timeout=cfg.assignment_timeout, clock=clock)
         self.media = Media(run, "/media")
         self.renders = run.renders_dir.resolve()
@@ -589,6 +606,21 @@ def _make_app(study: StudyServer):
               Route("/media/{path:path}", media), Route("/favicon.ico", favicon), Route("/status", status),
               Route("/submit", submit, methods=["POST"])]  # fmt: skip
     return Starlette(routes=routes, exception_handlers={404: not_found, 405: not_allowed, 500: failed})
+
+
+def _open_files_for(connections: int) -> None:
+    """Each connection is an open file: raise this process's soft limit to fit them (up to the hard
+    limit), or say how far it can go."""
+    import resource
+
+    want = connections + 256  # the database, videos being sent, the rest of the process
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or soft >= want:
+        return
+    if hard != resource.RLIM_INFINITY and hard < want:
+        raise EvalkitError(f"--max-connections {connections}: this system allows {hard} open files per process; "
+                           f"use at most {max(1, hard - 256)} or raise the limit (ulimit -n)")  # fmt: skip
+    resource.setrlimit(resource.RLIMIT_NOFILE, (want, hard))
 
 
 def _media_file(renders: Path, rel: str) -> Path | None:

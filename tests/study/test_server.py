@@ -4,19 +4,25 @@ doing a whole HIT, the preview that blocks answering, Next disabled until an ans
 
 from __future__ import annotations
 
+import contextlib
 import http.cookiejar
 import json
 import re
+import socket
 import sqlite3
 import threading
+import time
 import urllib.error
 import urllib.parse
 import urllib.request
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
 import pytest
+from studyclient import all_at_once, begin, form, raw_exchange, request, submission
 from studyrun import launch_chromium, make_run, study_config
 
+from evalkit.errors import EvalkitError
 from study.analysis import Settings, analyze
 from study.build import build_study
 from study.design import read_manifest
@@ -164,8 +170,18 @@ def test_media_with_ranges_and_nothing_outside_renders(server, built):
         assert err.value.code == 404, bad
 
 
+@pytest.fixture
+def small_server(built, tmp_path):
+    """A server that serves at most 12 connections: room for one browser, easy to fill up."""
+    srv = StudyServer(built, study_config(), port=0, db=tmp_path / "small.sqlite", quiet=True, max_connections=12)
+    srv.start()
+    yield srv
+    srv.shutdown()
+
+
 @pytest.mark.slow
-def test_a_participant_completes_a_hit_in_chromium(server):
+def test_a_participant_completes_a_hit_in_chromium(small_server):
+    server = small_server
     pw, browser = launch_chromium()
     try:
         page = browser.new_page(viewport={"width": 1280, "height": 860})
@@ -199,8 +215,21 @@ def test_a_participant_completes_a_hit_in_chromium(server):
             chosen.append(choice)
             assert page.is_enabled("#next")
             assert page.get_attribute(f"#scale button[data-choice='{choice}']", "aria-pressed") == "true"
+            if i < n - 1:
+                page.click("#next")
+        # the server is full when the answers go: 503, nothing stored, the page sends them again
+        held = [socket.create_connection(("127.0.0.1", _port(server))) for _ in range(12)]
+        try:
+            deadline = time.monotonic() + 10
+            while len(server._server.server_state.connections) < 12 and time.monotonic() < deadline:
+                time.sleep(0.05)
             page.click("#next")
-        page.wait_for_selector("text=Your answers are saved.")
+            page.wait_for_selector("text=The study server is busy")
+            assert server.db.assignment(aid)["status"] == "open"
+        finally:
+            for s in held:
+                s.close()
+        page.wait_for_selector("text=Your answers are saved.", timeout=20000)
         assert not errors
         row = server.db.assignment(aid)
         assert row["status"] == "Submitted"
@@ -232,3 +261,234 @@ def test_preview_shows_the_task_but_blocks_answering(server):
     finally:
         browser.close()
         pw.stop()
+
+
+# ----------------------------------------------------------------------------------------------
+# Ownership, the cap, limits and load (raw sockets on 127.0.0.1; every count and time is bounded)
+
+
+def _port(server) -> int:
+    return int(server.url.rsplit(":", 1)[1])
+
+
+def _crowd_server(built, tmp_path, **kw):
+    """A server with room for a crowd: 100 workers per HIT, 600 places over the 6 HITs."""
+    srv = StudyServer(built, study_config(workers=100), port=0, db=tmp_path / "crowd.sqlite", quiet=True, **kw)
+    srv.start()
+    return srv
+
+
+def _check_export(server, built, tmp_path, sent: dict[str, str]) -> None:
+    """The export holds exactly the answers sent, once each, under the assignment they were sent for."""
+    n = export(built, study_config(workers=100), tmp_path / "export.csv", db=server.db.path)
+    res = read_batch_csv(tmp_path / "export.csv")
+    ids = [a.assignment_id for a in res.assignments]
+    assert n == len(sent) and len(ids) == len(set(ids)) == len(sent)  # nothing lost, nothing twice
+    stored = {a.assignment_id: json.dumps(list(a.responses)) for a in res.assignments}
+    assert stored == {aid: json.dumps(json.loads(text)) for aid, text in sent.items()}
+
+
+@pytest.mark.parametrize("n", [100, 500])
+def test_participants_submitting_at_the_same_instant_lose_nothing(built, tmp_path, n):
+    srv = _crowd_server(built, tmp_path)  # 500 is the documented limit of open connections
+    try:
+        port = _port(srv)
+        people = begin(port, n)
+        sent = {p.assignment: _answers(srv, p.hit, oriented=1 + i % 7, rt_ms=10000 + i) for i, p in enumerate(people)}
+        t0 = time.perf_counter()
+        replies = all_at_once(port, [submission(port, p, sent[p.assignment]) for p in people])
+        seconds = time.perf_counter() - t0
+        assert [r.status for r in replies] == [200] * n
+        assert all(b"Your answers are saved." in r.body for r in replies)
+        print(f"{n} simultaneous submissions: {n} answered 200 in {seconds:.2f} s")
+        assert srv.db.counts() == {"participants": n, "open": 0, "submitted": n, "released": 0}
+        _check_export(srv, built, tmp_path, sent)
+    finally:
+        srv.shutdown()
+
+
+def test_beyond_the_connection_limit_a_clean_503_and_a_retry_stores(built, tmp_path):
+    srv = _crowd_server(built, tmp_path, max_connections=100)
+    try:
+        port = _port(srv)
+        people = begin(port, 150, batch=50)
+        sent = {p.assignment: _answers(srv, p.hit, rt_ms=20000 + i) for i, p in enumerate(people)}
+        replies = all_at_once(port, [submission(port, p, sent[p.assignment]) for p in people])
+        statuses = [r.status for r in replies]
+        assert set(statuses) <= {200, 503}, set(statuses)  # never a dropped connection
+        refused = [p for p, r in zip(people, replies, strict=True) if r.status == 503]
+        assert all(r.headers.get("connection") == "close" for r in replies if r.status == 503)
+        assert srv.db.counts()["submitted"] == statuses.count(200)  # a 503 stored nothing
+        for start in range(0, len(refused), 50):  # the pages send again
+            again = all_at_once(port, [submission(port, p, sent[p.assignment]) for p in refused[start : start + 50]])
+            assert [r.status for r in again] == [200] * len(again)
+        print(f"150 simultaneous submissions at a limit of 100 connections: {statuses.count(200)} stored, "
+              f"{len(refused)} answered 503, all stored on retry")  # fmt: skip
+        _check_export(srv, built, tmp_path, sent)
+        # deterministic: with the limit's connections held open, one more request is refused cleanly
+        held = [socket.create_connection(("127.0.0.1", port)) for _ in range(100)]
+        try:
+            deadline = time.monotonic() + 10
+            while len(srv._server.server_state.connections) < 100 and time.monotonic() < deadline:
+                time.sleep(0.05)
+            got, closed, _ = raw_exchange(port, request(port, "GET", "/status"))
+            assert got.startswith(b"HTTP/1.1 503") and closed
+        finally:
+            for s in held:
+                s.close()
+    finally:
+        srv.shutdown()
+
+
+def test_a_foreign_submission_is_refused_and_the_owner_then_stored(server):
+    owner, other = _opener(), _opener()
+    hit, aid = _start(server, owner)
+    _start(server, other)
+    token = _token(server, owner, hit, aid)
+    mine, theirs = _answers(server, hit, oriented=6), _answers(server, hit, oriented=1)
+    # another participant, with their own cookie, with the owner's token, or with no cookie at all
+    assert _post(server, other, aid, theirs, token="")[0] == 403
+    status, text = _post(server, other, aid, theirs, token=token)
+    assert status == 403 and "nothing was saved" in text
+    assert _post(server, urllib.request.build_opener(), aid, theirs, token=token)[0] == 403
+    assert _post(server, owner, aid, theirs, token="0" * 32)[0] == 403  # the owner's cookie, a wrong token
+    row = server.db.assignment(aid)
+    assert row["status"] == "open" and row["responses"] is None  # nothing stored
+    with pytest.raises(urllib.error.HTTPError) as err:  # nor is the owner's page (and token) shown to them
+        other.open(f"{server.url}/hit/{hit}?assignmentId={aid}")
+    assert err.value.code == 403 and token not in err.value.read().decode()
+    status, text = _post(server, owner, aid, mine, token=token)
+    assert status == 200 and "Your answers are saved." in text
+    assert server.db.assignment(aid)["responses"] == mine
+
+
+def test_a_post_from_another_site_is_refused(server):
+    opener = _opener()
+    hit, aid = _start(server, opener)
+    token = _token(server, opener, hit, aid)
+    for origin in ("http://evil.example", "null", server.url.replace("127.0.0.1", "localhost")):
+        status, text = _post(server, opener, aid, _answers(server, hit), token, headers={"Origin": origin})
+        assert status == 403 and "another site" in text, origin
+    assert server.db.assignment(aid)["status"] == "open"
+    assert _post(server, opener, aid, _answers(server, hit), token, headers={"Origin": server.url})[0] == 200
+
+
+def test_refusals_before_an_assignment_is_accepted(server):
+    opener = _opener()
+    hit, aid = _start(server, opener)
+    answers = _answers(server, hit)
+    for bad in ("", "ASSIGNMENT_ID_NOT_AVAILABLE"):  # a preview page submitted: nothing was accepted
+        status, text = _post(server, opener, bad, answers, token="")
+        assert status == 400 and "Nothing to submit" in text
+    assert _post(server, opener, aid + "\x00", answers, token="")[0] == 400
+    assert _post(server, opener, aid, answers.replace('"cid"', '"c\\u0000id"'))[0] == 400
+    assert server.db.counts()["submitted"] == 0
+
+
+def test_open_assignments_hold_their_place_until_released(built, tmp_path):
+    now = [datetime(2030, 1, 1, tzinfo=UTC)]
+    cfg = study_config(workers=1, assignment_timeout=600)
+    srv = StudyServer(built, cfg, port=0, db=tmp_path / "cap.sqlite", quiet=True, clock=lambda: now[0])
+    srv.start()
+    try:
+        people = [_opener() for _ in range(len(srv.hit_ids))]
+        tickets = [_start(srv, p) for p in people]
+        assert sorted(h for h, _ in tickets) == sorted(srv.hit_ids)  # one place per HIT, each taken
+        late = _opener()
+        with late.open(srv.url + "/start") as resp:
+            assert "no more comparisons" in resp.read().decode()  # the open ones count toward workers
+        with urllib.request.urlopen(srv.url + "/status") as resp:
+            assert "0 of 6 assignments submitted, 6 open" in resp.read().decode()
+        first_token = _token(srv, people[0], *tickets[0])
+        second_token = _token(srv, people[1], *tickets[1])
+        now[0] += timedelta(seconds=601)  # nobody submitted in time: every place is released
+        hit, _ = _start(srv, late)
+        assert hit == tickets[0][0]  # the first HIT again, to the participant who waited
+        with urllib.request.urlopen(srv.url + "/status") as resp:
+            text = resp.read().decode()
+        assert "0 of 6 assignments submitted, 1 open" in text and "6 released" in text
+        # a late submission stores nothing once its place went to someone else, and is kept while there is room
+        status, text = _post(srv, people[0], tickets[0][1], _answers(srv, tickets[0][0]), first_token)
+        assert status == 410 and "nothing was saved" in text
+        assert _post(srv, people[1], tickets[1][1], _answers(srv, tickets[1][0]), second_token)[0] == 200
+        assert srv.db.counts() == {"participants": 7, "open": 1, "submitted": 1, "released": 5}  # one submitted late
+    finally:
+        srv.shutdown()
+
+
+@pytest.fixture
+def strict_server(built, tmp_path):
+    srv = StudyServer(built, study_config(), port=0, db=tmp_path / "strict.sqlite", quiet=True,
+                      head_timeout=1.0, body_timeout=1.0)  # fmt: skip
+    srv.start()
+    yield srv
+    srv.shutdown()
+
+
+def test_bad_paths_are_not_found_and_the_server_keeps_serving(strict_server):
+    port = _port(strict_server)
+    for bad in ("/media/%00", "/media/%00.mp4", "/media/full/%00/x.mp4", "/media/" + "a" * 5000,
+                "/media/" + "/".join(["b" * 300] * 3), "/media/full/%ff%fe.mp4", "/hit/" + "x" * 5000,
+                "/media/full/..%2f..%2fconfig.toml", "/media/%5c..%5cconfig.toml"):  # fmt: skip
+        got, closed, _ = raw_exchange(port, request(port, "GET", bad))
+        assert got.startswith(b"HTTP/1.1 404"), (bad[:40], got[:60])
+    got, closed, _ = raw_exchange(port, request(port, "GET", "/media/" + "c" * 200_000))  # over the head limit
+    assert got.startswith(b"HTTP/1.1 400") and closed
+    with urllib.request.urlopen(strict_server.url + "/status") as resp:
+        assert resp.status == 200
+
+
+def test_an_oversized_body_gets_413_and_is_never_read_as_a_request(strict_server):
+    port = _port(strict_server)
+    hidden = b"x=1\r\n\r\nGET /status HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
+    raw = request(port, "POST", "/submit", body=hidden, headers={"Content-Length": str(2 << 20),
+                                                                 "Connection": "keep-alive"})  # fmt: skip
+    got, closed, _ = raw_exchange(port, raw)
+    assert got.startswith(b"HTTP/1.1 413") and closed
+    assert got.count(b"HTTP/1.1") == 1 and b"Study status" not in got
+    chunk = b"x" * 65536
+    chunked = b"".join(b"%x\r\n%s\r\n" % (len(chunk), chunk) for _ in range(20)) + b"0\r\n\r\n"  # 1.25 MiB
+    raw = request(port, "POST", "/submit", headers={"Transfer-Encoding": "chunked"}).replace(
+        b"Content-Length: 0\r\n", b"") + chunked  # fmt: skip
+    got, closed, _ = raw_exchange(port, raw)
+    assert got.startswith(b"HTTP/1.1 413") and closed
+
+
+def test_a_body_shorter_than_announced_or_a_slow_head_times_out(strict_server):
+    port = _port(strict_server)
+    opener = _opener()
+    hit, aid = _start(strict_server, opener)
+    body = form(assignmentId=aid, responses=_answers(strict_server, hit))
+    raw = request(port, "POST", "/submit", body=body, headers={"Content-Length": str(len(body) + 500)})
+    got, closed, seconds = raw_exchange(port, raw)
+    assert got.startswith(b"HTTP/1.1 408") and closed and seconds < 5
+    got, closed, seconds = raw_exchange(port, b"GET /status HTTP/1.1\r\nHost: 127.0.0.1\r\n", pause_after=10,
+                                        wait=0.5)  # a head that never ends  # fmt: skip
+    assert closed and seconds < 5 and b"Study status" not in got
+    got, closed, seconds = raw_exchange(port, b"")  # a connection that sends nothing
+    assert closed and seconds < 5
+    assert strict_server.db.counts()["submitted"] == 0
+
+
+def test_a_database_of_the_first_schema_is_carried_over(tmp_path):
+    path = tmp_path / "v1.sqlite"
+    with contextlib.closing(sqlite3.connect(path)) as con:
+        con.executescript("""
+            CREATE TABLE participants (participant_id TEXT PRIMARY KEY, created TEXT NOT NULL);
+            CREATE TABLE assignments (assignment_id TEXT PRIMARY KEY, hit_id TEXT NOT NULL,
+                participant_id TEXT NOT NULL REFERENCES participants(participant_id), accept_time TEXT NOT NULL,
+                submit_time TEXT, responses TEXT, status TEXT NOT NULL CHECK (status IN ('open', 'Submitted')),
+                UNIQUE (hit_id, participant_id));
+            INSERT INTO participants VALUES ('P-0000000000000001', '2030-01-01T00:00:00+00:00');
+            INSERT INTO assignments VALUES ('L00000000000000000001', 'h1', 'P-0000000000000001',
+                '2030-01-01T00:00:00+00:00', '2030-01-01T00:10:00+00:00', '[]', 'Submitted');
+            INSERT INTO assignments VALUES ('L00000000000000000002', 'h2', 'P-0000000000000001',
+                '2030-01-01T00:20:00+00:00', NULL, NULL, 'open');
+        """)
+    db = StudyDB(path, clock=lambda: datetime(2030, 1, 1, 0, 30, tzinfo=UTC))
+    assert [r["assignment_id"] for r in db.submitted()] == ["L00000000000000000001"]
+    assert len(db.assignment("L00000000000000000002")["token"]) == 32
+    assert db.counts() == {"participants": 1, "open": 1, "submitted": 1, "released": 0}
+    (tmp_path / "junk.sqlite").write_bytes(b"not a database at all" * 100)
+    with pytest.raises(EvalkitError, match="not a study database"):
+        StudyDB(tmp_path / "junk.sqlite")
