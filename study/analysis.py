@@ -17,7 +17,6 @@ import pandas as pd
 
 from evalkit.errors import EvalkitError, InputError
 from study.design import Comparison
-from study.pseudonyms import pseudonym
 from study.results import Assignment, Results
 
 REALISM_COLUMNS = ("method", "realism", "ci_low", "ci_high", "p_value", "n_workers", "n_comparisons")
@@ -67,7 +66,7 @@ class Settings:
 
 @dataclass
 class Analysis:
-    comparisons: pd.DataFrame  # one row per answered comparison, workers as pseudonyms
+    comparisons: pd.DataFrame  # one row per answered comparison, workers by their labels (W-001, ...)
     workers: pd.DataFrame
     funnel: pd.DataFrame
     realism: pd.DataFrame
@@ -81,12 +80,15 @@ class Analysis:
 # Answers joined with the design
 
 
-def answers_table(manifest: Sequence[Comparison], results: Results, salt: bytes, *,
+def answers_table(manifest: Sequence[Comparison], results: Results, *,
                   skip_malformed: bool = False) -> tuple[pd.DataFrame, dict[str, Any]]:  # fmt: skip
     """One row per answer with the design's columns, the oriented answer and a time in seconds.
 
     An assignment must answer exactly the comparisons of its HIT; a worker with two assignments of
-    one HIT keeps the first submitted. Worker ids are replaced by pseudonyms here and go no further."""
+    one HIT keeps the first submitted. Worker ids are replaced here by labels ``W-001``, ``W-002``, ...
+    in the order of each worker's first submission (then assignment id), and go no further: the
+    labels say nothing about the ids, and the same answers always get the same labels, so the
+    bootstrap (which draws workers in label order) and every file written are the same on every run."""
     by_cid = {c.cid: c for c in manifest}
     hit_cids: dict[str, set[str]] = {}
     for c in manifest:
@@ -104,7 +106,7 @@ def answers_table(manifest: Sequence[Comparison], results: Results, salt: bytes,
             continue
         good.append(a)
     # a worker seen twice in one HIT (re-posted batch, merged files): the first submission counts
-    order = sorted(range(len(good)), key=lambda i: (good[i].submit_time is None, good[i].submit_time or 0, i))
+    order = sorted(range(len(good)), key=lambda i: _submission_order(good[i]) + (i,))
     seen: set[tuple[str, str]] = set()
     kept: list[Assignment] = []
     for i in order:
@@ -115,10 +117,11 @@ def answers_table(manifest: Sequence[Comparison], results: Results, salt: bytes,
             continue
         seen.add(key)
         kept.append(a)
+    labels = worker_labels(kept)
     kinds = sorted({a.kind for a in kept})
     rows = []
     for a in kept:
-        worker = pseudonym(a.worker_id, salt)
+        worker = labels[a.worker_id]
         share = a.work_seconds / len(a.responses) if a.work_seconds is not None and a.responses else math.nan
         for r in a.responses:
             c = by_cid[r["cid"]]
@@ -132,6 +135,25 @@ def answers_table(manifest: Sequence[Comparison], results: Results, salt: bytes,
     notes["kinds"] = kinds
     notes["assignments"] = len(kept)
     return df, notes
+
+
+def _submission_order(a: Assignment) -> tuple:
+    """Assignments in the order they were submitted (an unknown time last), ties by assignment id:
+    nothing that depends on the order of the input files or on a random salt."""
+    t = a.submit_time
+    return (t is None, t.timestamp() if t is not None else 0.0, a.assignment_id)
+
+
+def worker_labels(assignments: Sequence[Assignment]) -> dict[str, str]:
+    """``{worker id: "W-001", ...}`` numbered by each worker's first submission."""
+    first: dict[str, tuple] = {}
+    for a in assignments:
+        key = _submission_order(a)
+        if a.worker_id not in first or key < first[a.worker_id]:
+            first[a.worker_id] = key
+    ordered = sorted(first, key=lambda w: (first[w], w))
+    width = max(3, len(str(len(ordered))))
+    return {w: f"W-{i:0{width}d}" for i, w in enumerate(ordered, start=1)}
 
 
 def _check_assignment(a: Assignment, hit_cids: dict[str, set[str]]) -> None:
@@ -361,7 +383,7 @@ def agreement(df: pd.DataFrame) -> dict[str, Any]:
 # ----------------------------------------------------------------------------------------------
 
 
-def analyze(manifest: Sequence[Comparison], results: Results, salt: bytes, settings: Settings,
+def analyze(manifest: Sequence[Comparison], results: Results, settings: Settings,
             methods: Sequence[str] | None = None, *, skip_malformed: bool = False) -> Analysis:  # fmt: skip
     """The whole analysis of one study's answers.
 
@@ -386,7 +408,7 @@ def analyze(manifest: Sequence[Comparison], results: Results, salt: bytes, setti
     draws keep the correlation between methods) and Holm's correction across all pairs; the per-method
     tests against 0 are Holm-corrected as one family too.
     """
-    df, notes = answers_table(manifest, results, salt, skip_malformed=skip_malformed)
+    df, notes = answers_table(manifest, results, skip_malformed=skip_malformed)
     if df.empty:
         raise EvalkitError("the results hold no answers to this study's HITs")
     if "simulated" in notes["kinds"] and len(notes["kinds"]) > 1:

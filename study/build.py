@@ -16,7 +16,6 @@ from evalkit.run import RunFolder
 from study.config import StudyConfig, load_study_config
 from study.design import MANIFEST_COLUMNS, build_design, file_hash, write_manifest
 from study.pages import media_paths, write_pages
-from study.pseudonyms import ensure_salt
 
 DESIGN_SCHEMA = "evalkit.study-design/1"
 PUBLISHED = "published.csv"
@@ -49,7 +48,6 @@ def build_study(run: RunFolder, cfg: StudyConfig | None = None, *, force: bool =
                 raise EvalkitError(f"{run.study_dir / PUBLISHED}: HITs of this study are published and the new "
                                    f"design differs from {manifest}; use --force to rebuild anyway")  # fmt: skip
     run.study_dir.mkdir(parents=True, exist_ok=True)
-    ensure_salt(run.study_dir)
     pages = write_pages(run, design, cfg)
     write_manifest(manifest, design.comparisons)
     n_pairs = len({c.pair_id for c in design.comparisons if not c.sentinel})

@@ -210,11 +210,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _relative(path: Path, start: Path) -> str:
+    import os
+
+    try:
+        return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()
+    except ValueError:  # another drive
+        return str(path)
+
+
 def cmd_analyze(args: argparse.Namespace) -> int:
     from study.analysis import Settings, analyze, write_analysis
     from study.build import load_design_json
     from study.design import file_hash, read_manifest
-    from study.pseudonyms import load_salt
     from study.results import read_results
 
     manifest = read_manifest(args.manifest)
@@ -222,10 +230,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     params = load_design_json(design_path)["parameters"] if design_path.exists() else {}
     settings = Settings.from_dict(params, bootstrap=args.bootstrap, seed=args.seed)
     results = read_results(args.results, skip_malformed=args.skip_malformed)
-    salt = load_salt(args.manifest.parent)
-    a = analyze(manifest, results, salt, settings, skip_malformed=args.skip_malformed)
-    inputs = {"manifest": str(args.manifest), "manifest_sha256": file_hash(args.manifest),
-              "results": [str(p) for p in args.results], "settings": settings.__dict__}  # fmt: skip
+    a = analyze(manifest, results, settings, skip_malformed=args.skip_malformed)
+    # paths as seen from the output folder: a run moved or rebuilt elsewhere writes the same summary
+    inputs = {"manifest": _relative(args.manifest, args.out), "manifest_sha256": file_hash(args.manifest),
+              "results": [_relative(p, args.out) for p in args.results], "settings": settings.__dict__}  # fmt: skip
     write_analysis(a, args.out, inputs)
     if a.notes["data"] == "simulated":
         print("SIMULATED DATA: these numbers come from simulated workers, not people")

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import io
 import math
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, fields, replace
@@ -83,6 +84,25 @@ class Design:
 
 # ----------------------------------------------------------------------------------------------
 # Inputs
+
+
+def utf8_text(path: Path) -> str:
+    """A text input's content: UTF-8, a leading byte-order mark dropped (as every study reader
+    does); anything else is one error naming the line of the first byte that is not UTF-8."""
+    data = Path(path).read_bytes()
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise InputError(path, line, None, f"not UTF-8 text (byte 0x{data[exc.start]:02x})") from None
+
+
+def control_character(text: str) -> str | None:
+    """The first control character in ``text`` as a name such as ``NUL`` or ``U+001B``, else ``None``."""
+    for ch in text:
+        if ord(ch) < 0x20 or 0x7F <= ord(ch) < 0xA0:
+            return "NUL" if ch == "\0" else f"U+{ord(ch):04X}"
+    return None
 
 
 def read_sets_csv(path: Path) -> list[StudySet]:
@@ -303,34 +323,54 @@ def read_manifest(path: Path) -> list[Comparison]:
     if not path.is_file():
         raise EvalkitError(f"{path}: no such file (written by `evalkit study build`)")
     out: list[Comparison] = []
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
+    reader = csv.DictReader(io.StringIO(utf8_text(path), newline=""))
+    try:
         missing = [c for c in MANIFEST_COLUMNS if c not in (reader.fieldnames or [])]
-        if missing:
-            raise InputError(path, 1, None, f"missing columns {', '.join(missing)}")
-        seen: set[str] = set()
-        for row in reader:
-            line = reader.line_num
-            values: dict = {}
-            for f in fields(Comparison):
-                text = row.get(f.name)
-                if text is None or text == "":
-                    raise InputError(path, line, f.name, "empty")
-                if f.name in ("position", "repetition", "sentinel"):
-                    try:
-                        values[f.name] = int(text)
-                    except ValueError:
-                        raise InputError(path, line, f.name, f"expected a whole number, got {text!r}") from None
-                else:
-                    values[f.name] = text
-            if values["gt_side"] not in ("A", "B"):
-                raise InputError(path, line, "gt_side", f"expected A or B, got {values['gt_side']!r}")
-            if values["sentinel"] not in (0, 1):
-                raise InputError(path, line, "sentinel", f"expected 0 or 1, got {values['sentinel']}")
-            if values["cid"] in seen:
-                raise InputError(path, line, "cid", f"{values['cid']!r} listed twice")
-            seen.add(values["cid"])
-            out.append(Comparison(**values))
+    except csv.Error as exc:
+        raise InputError(path, 1, None, f"not CSV ({exc})") from None
+    if missing:
+        raise InputError(path, 1, None, f"missing columns {', '.join(missing)}")
+    seen: set[str] = set()
+    pairs: dict[str, tuple[str, str, int]] = {}  # pair_id -> (method, set_id, line)
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            break
+        except csv.Error as exc:
+            raise InputError(path, reader.line_num, None, f"not CSV ({exc})") from None
+        line = reader.line_num
+        values: dict = {}
+        for f in fields(Comparison):
+            text = row.get(f.name)
+            if text is None or text == "":
+                raise InputError(path, line, f.name, "empty")
+            bad = control_character(text)
+            if bad:
+                raise InputError(path, line, f.name, f"holds the control character {bad}")
+            if f.name in ("position", "repetition", "sentinel"):
+                if not (text.isascii() and text.isdigit() and len(text) <= 6):
+                    raise InputError(path, line, f.name, f"expected a whole number, got {text[:40]!r}")
+                values[f.name] = int(text)
+            else:
+                values[f.name] = text
+        if values["gt_side"] not in ("A", "B"):
+            raise InputError(path, line, "gt_side", f"expected A or B, got {values['gt_side']!r}")
+        if values["sentinel"] not in (0, 1):
+            raise InputError(path, line, "sentinel", f"expected 0 or 1, got {values['sentinel']}")
+        if values["cid"] in seen:
+            raise InputError(path, line, "cid", f"{values['cid']!r} listed twice")
+        if values["left"] == values["right"]:
+            raise InputError(path, line, "right", f"compares {values['left']!r} with itself")
+        seen.add(values["cid"])
+        pid, method, sid = values["pair_id"], values["method"], values["set_id"]
+        if pid in pairs and pairs[pid][:2] != (method, sid):
+            m0, s0, l0 = pairs[pid]
+            what = ("method", f"under {m0!r} on line {l0} and {method!r} here") if m0 != method else (
+                "set_id", f"in set {s0!r} on line {l0} and {sid!r} here")  # fmt: skip
+            raise InputError(path, line, what[0], f"pair {pid!r} is compared {what[1]}")
+        pairs.setdefault(pid, (method, sid, line))
+        out.append(Comparison(**values))
     if not out:
         raise InputError(path, None, None, "no comparisons")
     return out

@@ -6,6 +6,7 @@ simulation, all read into :class:`Assignment`; a row that cannot be read exactly
 from __future__ import annotations
 
 import csv
+import io
 import json
 import re
 import xml.etree.ElementTree as ET
@@ -18,6 +19,7 @@ from typing import Any
 
 from evalkit.errors import EvalkitError, InputError
 from evalkit.io import atomic_write
+from study.design import control_character, utf8_text
 from study.trial import COMPARISON
 
 # The columns of a batch results CSV, in MTurk's order (shared/FORMATS.md section 4).
@@ -29,6 +31,8 @@ ASSIGNMENT_COLUMNS = ("AssignmentId", "WorkerId", "AssignmentStatus", "AcceptTim
                       "WorkTimeInSeconds", "LifetimeApprovalRate", "Last30DaysApprovalRate",
                       "Last7DaysApprovalRate")  # fmt: skip
 STATUSES = ("Submitted", "Approved", "Rejected")
+MAX_WORK_SECONDS = 365 * 24 * 3600  # MTurk's longest assignment duration
+ID_FIELDS = ("AssignmentId", "WorkerId", "Input.hit_id", "HITId")
 SIMULATED_MARK = "evalkit:simulated"
 LOCAL_MARK = "evalkit:local"
 QFA_NS = "http://mechanicalturk.amazonaws.com/AWSMechanicalTurkDataSchemas/2005-10-01/QuestionFormAnswers.xsd"
@@ -160,7 +164,7 @@ def read_batch_csv(path: Path, *, skip_malformed: bool = False) -> Results:
     out = Results()
     if not path.is_file():
         raise EvalkitError(f"{path}: no such file")
-    with open(path, newline="", encoding="utf-8-sig") as fh:
+    with io.StringIO(utf8_text(path), newline="") as fh:
         reader = csv.reader(fh)
         try:
             header = next(reader)
@@ -217,22 +221,16 @@ def _assignment_from_row(get, answer_cols: Sequence[str], path: Path, line: int)
     status = get("AssignmentStatus")
     if status not in STATUSES:
         raise InputError(path, line, "AssignmentStatus", f"expected one of {', '.join(STATUSES)}, got {status!r}")
-    for name in ("AssignmentId", "WorkerId", "Input.hit_id"):
-        if not get(name).strip():
-            raise InputError(path, line, name, "empty")
-    times = {}
-    for name in ("AcceptTime", "SubmitTime"):
-        try:
-            times[name] = parse_time(get(name))
-        except ValueError as exc:
-            raise InputError(path, line, name, str(exc)) from None
+    _check_ids({name: get(name) for name in ID_FIELDS}, path, line)
+    times = _times(get("AcceptTime"), get("SubmitTime"), path, line)
     wt = get("WorkTimeInSeconds").strip()
     try:
         work = float(wt) if wt else None
     except ValueError:
-        raise InputError(path, line, "WorkTimeInSeconds", f"expected seconds, got {wt!r}") from None
-    if work is not None and not work >= 0:
-        raise InputError(path, line, "WorkTimeInSeconds", f"must be >= 0, got {wt!r}")
+        raise InputError(path, line, "WorkTimeInSeconds", f"expected seconds, got {wt[:40]!r}") from None
+    if work is not None and not 0 <= work <= MAX_WORK_SECONDS:
+        raise InputError(path, line, "WorkTimeInSeconds", f"must be in [0, {MAX_WORK_SECONDS}] seconds, "
+                                                          f"got {wt[:40]!r}")  # fmt: skip
     try:
         reward = parse_reward(get("Reward"))
     except ValueError as exc:
@@ -242,6 +240,30 @@ def _assignment_from_row(get, answer_cols: Sequence[str], path: Path, line: int)
     return Assignment(get("AssignmentId").strip(), get("Input.hit_id").strip(), get("WorkerId").strip(), status,
                       responses, times["AcceptTime"], times["SubmitTime"], work, reward, f"{path}:{line}",
                       get("HITId"), _kind(get("RequesterAnnotation")))  # fmt: skip
+
+
+def _check_ids(ids: dict[str, str], path: Path, line: int) -> None:
+    """Identifiers are non-empty (HITId may be) and hold no control characters (a NUL in a WorkerId
+    would make two workers one, or one worker two, in every table)."""
+    for name, value in ids.items():
+        if name != "HITId" and not value.strip():
+            raise InputError(path, line, name, "empty")
+        bad = control_character(value)
+        if bad:
+            raise InputError(path, line, name, f"holds the control character {bad}")
+
+
+def _times(accept_text: str, submit_text: str, path: Path, line: int) -> dict[str, datetime | None]:
+    times = {}
+    for name, text in (("AcceptTime", accept_text), ("SubmitTime", submit_text)):
+        try:
+            times[name] = parse_time(text)
+        except (ValueError, OverflowError) as exc:
+            raise InputError(path, line, name, str(exc)) from None
+    accept, submit = times["AcceptTime"], times["SubmitTime"]
+    if accept and submit and submit < accept:
+        raise InputError(path, line, "SubmitTime", f"{submit_text!r} is before AcceptTime {accept_text!r}")
+    return times
 
 
 def parse_question_form_answers(xml_text: str) -> dict[str, str]:
@@ -271,10 +293,9 @@ def read_api_jsonl(path: Path, *, skip_malformed: bool = False) -> Results:
     them, with ``hit_id`` added from the published HIT): the answers are QuestionFormAnswers XML."""
     path = Path(path)
     out = Results()
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise EvalkitError(f"{path}: no such file") from None
+    if not path.is_file():
+        raise EvalkitError(f"{path}: no such file")
+    lines = utf8_text(path).split("\n")
     for n, text in enumerate(lines, start=1):
         if not text.strip():
             continue
@@ -297,24 +318,22 @@ def _assignment_from_api(text: str, path: Path, n: int) -> Assignment:
         rec = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(path, n, None, f"not JSON ({exc.msg})") from None
+    except (ValueError, RecursionError):  # an integer of thousands of digits, or nesting too deep
+        raise InputError(path, n, None, "not JSON this reader takes (a number too long or nesting too deep)") from None
     if not isinstance(rec, dict):
         raise InputError(path, n, None, "expected an object")
     for name in ("AssignmentId", "WorkerId", "AssignmentStatus", "hit_id", "Answer"):
         if not isinstance(rec.get(name), str) or not rec[name]:
             raise InputError(path, n, name, "missing or empty")
+    _check_ids({name: rec[name] for name in ("AssignmentId", "WorkerId", "hit_id")}, path, n)
     if rec["AssignmentStatus"] not in STATUSES:
         raise InputError(path, n, "AssignmentStatus", f"unknown status {rec['AssignmentStatus']!r}")
+    times = _times(str(rec.get("AcceptTime") or ""), str(rec.get("SubmitTime") or ""), path, n)
     try:
         answers = parse_question_form_answers(rec["Answer"])
     except ValueError as exc:
         raise InputError(path, n, "Answer", str(exc)) from None
     responses = () if rec["AssignmentStatus"] == "Rejected" else _responses_from_answers(answers, (path, n))
-    times = {}
-    for name in ("AcceptTime", "SubmitTime"):
-        try:
-            times[name] = parse_time(rec.get(name) or "")
-        except ValueError as exc:
-            raise InputError(path, n, name, str(exc)) from None
     work = None
     if times["AcceptTime"] and times["SubmitTime"]:
         work = (times["SubmitTime"] - times["AcceptTime"]).total_seconds()

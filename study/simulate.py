@@ -181,7 +181,6 @@ def power(manifest: Sequence[Comparison], spec: Spec, workers: Sequence[int], ru
     ``runs`` simulated studies, how often it held the planted value, and how often it excluded 0."""
     from study.analysis import Settings, analyze
 
-    salt = f"power-analysis-{spec.seed}-internal-pseudonyms-only".encode()  # deterministic; never written
     rows = []
     for w in workers:
         widths: dict[str, list[float]] = {}
@@ -191,7 +190,7 @@ def power(manifest: Sequence[Comparison], spec: Spec, workers: Sequence[int], ru
             sim = simulate(manifest, Spec(**{**asdict(spec), "workers_per_hit": w, "seed": spec.seed + 1000 * r + w,
                                              "pool": None}))  # fmt: skip
             s = Settings.from_dict(settings or {}, bootstrap=n_boot, seed=r)
-            res = analyze(manifest, sim.results, salt, s)
+            res = analyze(manifest, sim.results, s)
             for _, row in res.realism.iterrows():
                 m = row["method"]
                 widths.setdefault(m, []).append(row["ci_high"] - row["ci_low"])

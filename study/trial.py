@@ -90,7 +90,9 @@ class TrialType:
                 if (d.minimum is not None and v < d.minimum) or (d.maximum is not None and v > d.maximum):
                     lo = "" if d.minimum is None else d.minimum
                     hi = "" if d.maximum is None else d.maximum
-                    raise ValueError(f"{d.name}: must be in [{lo}, {hi}], got {v}")
+                    digits = len(str(abs(v)))
+                    got = v if digits <= 24 else f"a number of {digits} digits"
+                    raise ValueError(f"{d.name}: must be in [{lo}, {hi}], got {got}")
             elif not isinstance(v, str) or not v:
                 raise ValueError(f"{d.name}: expected a non-empty string, got {v!r}")
             out[d.name] = v
@@ -101,8 +103,10 @@ class TrialType:
         answered twice is an error (the page never does that)."""
         try:
             rows = json.loads(text)
-        except (json.JSONDecodeError, TypeError) as exc:
+        except (ValueError, TypeError) as exc:  # ValueError: bad JSON, or an integer of thousands of digits
             raise ValueError(f"not JSON ({exc})") from None
+        except RecursionError:
+            raise ValueError("not JSON (nested too deeply)") from None
         if not isinstance(rows, list):
             raise ValueError(f"expected a JSON list, got {type(rows).__name__}")
         out, seen = [], set()
@@ -117,6 +121,8 @@ class TrialType:
             out.append(rec)
         return out
 
+
+MAX_RT_MS = 24 * 3600 * 1000  # a day: longer than any assignment may last, so a larger time is an error
 
 SCALE = (
     "Scene A much more realistic",
@@ -142,7 +148,7 @@ COMPARISON = TrialType(
     data=(
         Datum("cid", "string", "param:cid", doc="which comparison"),
         Datum("choice", "int", "response", 1, len(SCALE), doc="1 = Scene A much more realistic ... 7 = Scene B"),
-        Datum("rt_ms", "int", "time", 0, None, nullable=True, doc="time from showing to Next, milliseconds"),
+        Datum("rt_ms", "int", "time", 0, MAX_RT_MS, nullable=True, doc="time from showing to Next, milliseconds"),
     ),
     scale=SCALE,
     keys=tuple(str(i + 1) for i in range(len(SCALE))),

@@ -25,16 +25,14 @@ from study.analysis import (
     krippendorff_alpha,
     orient,
     score,
+    worker_labels,
     worker_table,
     write_analysis,
 )
 from study.build import build_study
 from study.design import Comparison, read_manifest
-from study.pseudonyms import load_salt, pseudonym
 from study.results import Assignment, Results
 from study.simulate import Spec, simulate
-
-SALT = b"0123456789abcdef0123456789abcdef-test"
 
 
 def test_orient_towards_the_generated_scene_by_hand():
@@ -98,9 +96,10 @@ def test_the_filters_on_hand_made_workers():
     results = Results([_assignment("AGOOD", GOOD), _assignment("AFLIP", flip),
                        _assignment("AQUICK", GOOD, rt=None, work=35.0),  # no rt_ms: 35 s / 7 = 5 s each
                        _assignment("AGOOD", [1] * 7, aid="A-again", submit=30)])  # fmt: skip
-    a = analyze(MANIFEST, results, SALT, Settings(bootstrap=200))
+    a = analyze(MANIFEST, results, Settings(bootstrap=200))
     w = a.workers.set_index("worker")
-    good, flip_, quick = (pseudonym(x, SALT) for x in ("AGOOD", "AFLIP", "AQUICK"))
+    # all three submitted at the same minute: labelled by assignment id (A-AFLIP, A-AGOOD, A-AQUICK)
+    flip_, good, quick = "W-001", "W-002", "W-003"
     assert list(a.workers.columns) == list(WORKER_COLUMNS)
     assert w.loc[good, "kept"] == 1 and w.loc[good, "reason"] == ""
     assert w.loc[flip_, ["repeated_pairs", "inconsistent_pairs", "kept"]].tolist() == [2, 2, 0]
@@ -140,11 +139,11 @@ def test_answers_must_match_their_hit():
     short = _assignment("AGOOD", GOOD)
     short = Assignment(**{**short.__dict__, "responses": short.responses[:-1]})
     with pytest.raises(InputError, match=r"batch.csv:2: Answer.responses: answers 6 of the 7 comparisons of h1"):
-        analyze(MANIFEST, Results([short]), SALT, Settings(bootstrap=50))
+        analyze(MANIFEST, Results([short]), Settings(bootstrap=50))
     stray = Assignment(**{**short.__dict__, "hit_id": "h9"})
     with pytest.raises(InputError, match=r"batch.csv:2: Input.hit_id: 'h9' is not a HIT"):
-        analyze(MANIFEST, Results([stray]), SALT, Settings(bootstrap=50))
-    ok = analyze(MANIFEST, Results([short, _assignment("AOTHER", GOOD)]), SALT, Settings(bootstrap=50),
+        analyze(MANIFEST, Results([stray]), Settings(bootstrap=50))
+    ok = analyze(MANIFEST, Results([short, _assignment("AOTHER", GOOD)]), Settings(bootstrap=50),
                  skip_malformed=True)  # fmt: skip
     assert len(ok.notes["skipped"]) == 1 and ok.notes["assignments"] == 1
 
@@ -163,12 +162,11 @@ def simulated(tmp_path_factory):
     manifest = read_manifest(run.study_dir / "manifest.csv")
     spec = Spec(latent={"atiss": -0.45, "full": 0.15, "loss-only": -0.05}, careless=0.1, fast=0.1, seed=11)
     sim = simulate(manifest, spec)
-    salt = load_salt(run.study_dir)
-    return run, manifest, sim, salt, analyze(manifest, sim.results, salt, Settings(bootstrap=2000, seed=1))
+    return run, manifest, sim, analyze(manifest, sim.results, Settings(bootstrap=2000, seed=1))
 
 
 def test_recovers_planted_realism_within_its_interval(simulated):
-    _, _, sim, _, a = simulated
+    _, _, sim, a = simulated
     r = a.realism.set_index("method")
     for m, planted in sim.truth["expected_realism"].items():
         assert r.loc[m, "ci_low"] <= planted <= r.loc[m, "ci_high"], (m, planted, r.loc[m].tolist())
@@ -179,8 +177,9 @@ def test_recovers_planted_realism_within_its_interval(simulated):
 
 
 def test_removes_the_planted_careless_and_fast_workers(simulated):
-    _, _, sim, salt, a = simulated
-    kind = {pseudonym(wid, salt): k for wid, k in sim.truth["workers"].items()}
+    _, _, sim, a = simulated
+    labels = worker_labels(sim.results.assignments)
+    kind = {labels[wid]: k for wid, k in sim.truth["workers"].items() if wid in labels}
     w = a.workers.assign(kind=a.workers["worker"].map(kind))
     planted_bad = w[w["kind"] != "attentive"]
     assert len(planted_bad) >= 8 and (planted_bad["kept"] == 0).all()
@@ -191,8 +190,8 @@ def test_removes_the_planted_careless_and_fast_workers(simulated):
     assert a.agreement["kept"]["alpha_interval"] > a.agreement["all"]["alpha_interval"]
 
 
-def test_reports_hold_pseudonyms_only(simulated, tmp_path):
-    run, _, sim, salt, a = simulated
+def test_reports_hold_labels_only(simulated, tmp_path):
+    run, _, sim, a = simulated
     files = write_analysis(a, tmp_path / "out", {"results": ["sim.csv"]})
     names = {p.name for p in files}
     assert {"realism.csv", "workers.csv", "funnel.csv", "pairwise.csv", "summary.json", "SIMULATED.txt"} <= names
@@ -200,9 +199,8 @@ def test_reports_hold_pseudonyms_only(simulated, tmp_path):
     for p in files:
         text = p.read_text()
         assert not any(wid in text for wid in worker_ids), p
-        assert salt.decode() not in text
     workers = pd.read_csv(tmp_path / "out" / "workers.csv")
-    assert workers["worker"].str.fullmatch(r"W-[0-9a-f]{12}").all()
+    assert workers["worker"].tolist() == [f"W-{i:03d}" for i in range(1, len(workers) + 1)]
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["simulated"] is True and summary["data"] == "simulated"
     realism = pd.read_csv(tmp_path / "out" / "realism.csv")
@@ -210,11 +208,11 @@ def test_reports_hold_pseudonyms_only(simulated, tmp_path):
 
 
 def test_simulated_and_real_answers_are_never_mixed(simulated):
-    _, manifest, sim, salt, _ = simulated
+    _, manifest, sim, _ = simulated
     real = Assignment(**{**sim.results.assignments[0].__dict__, "assignment_id": "REAL1", "worker_id": "A1REAL",
                          "kind": "real"})  # fmt: skip
     with pytest.raises(Exception, match="simulated and real answers are mixed"):
-        analyze(manifest, Results([*sim.results.assignments[1:], real]), salt, Settings(bootstrap=50))
+        analyze(manifest, Results([*sim.results.assignments[1:], real]), Settings(bootstrap=50))
 
 
 def test_study_modules_import_without_torch():

@@ -99,7 +99,7 @@ def test_build_writes_the_manifest_and_is_deterministic(tmp_path):
     assert len(rows) == 6 * 7 and rows[0].cid == "hit-001-01"  # 12 pairs / 2 per HIT x (2 x 3 + 1 sentinel)
     build_study(run, allow_missing_media=True)
     assert path.read_bytes() == first
-    assert (run.study_dir / "pseudonym_salt.txt").exists() and (run.study_dir / "design.json").exists()
+    assert (run.study_dir / "design.json").exists()
 
 
 def test_build_refuses_missing_videos_and_bad_inputs(tmp_path):

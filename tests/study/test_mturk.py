@@ -32,7 +32,6 @@ from study.mturk import (
     qualification_requirements,
     read_published,
 )
-from study.pseudonyms import load_salt
 from study.results import read_results
 
 MEDIA = {"media_base_url": "https://media.example.org/renders"}
@@ -171,7 +170,7 @@ def test_collect_follows_pages_into_the_results_format(run):
         assert res.rejected == (2 if len(files) == 2 else 1)
         assert {a.hit_id for a in res.assignments} == {"hit-001", "hit-002"}
         assert all(a.work_seconds == 95 for a in res.assignments)
-    a = analyze(manifest, read_results([out]), load_salt(run.study_dir), Settings(bootstrap=50))
+    a = analyze(manifest, read_results([out]), Settings(bootstrap=50))
     assert a.notes["assignments"] == 3 and a.notes["data"] == "real"
     assert not any("AWORKER" in w for w in a.workers["worker"])
     assert a.realism["realism"].tolist() == pytest.approx([-1 / 3, -1 / 3])

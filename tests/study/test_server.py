@@ -26,7 +26,6 @@ from evalkit.errors import EvalkitError
 from study.analysis import Settings, analyze
 from study.build import build_study
 from study.design import read_manifest
-from study.pseudonyms import load_salt
 from study.results import read_batch_csv
 from study.server import StudyDB, StudyServer, export
 
@@ -142,7 +141,7 @@ def test_submission_round_trip_and_export(server, built, tmp_path):
     res = read_batch_csv(tmp_path / "local.csv")
     assert n == 1 and res.assignments[0].kind == "local" and res.assignments[0].hit_id == hit
     manifest = read_manifest(built.study_dir / "manifest.csv")
-    a = analyze(manifest, res, load_salt(built.study_dir), Settings(bootstrap=50))
+    a = analyze(manifest, res, Settings(bootstrap=50))
     assert a.notes["data"] == "local" and a.notes["assignments"] == 1
     assert a.realism["realism"].tolist() == pytest.approx([-1 / 3] * len(a.realism))
 
