@@ -140,6 +140,23 @@ def test_markup_in_ids_is_shown_as_text_in_the_browser(evil_run):
 
 
 @pytest.mark.slow
+def test_only_the_served_page_carries_an_assignment_token(evil_run):
+    from study.config import parse_study_config
+    from study.pages import render_hit
+
+    cfg = parse_study_config(MEDIA_STUDY)
+    rows = [c for c in read_manifest(evil_run.study_dir / "manifest.csv") if c.hit_id == "hit-001"]
+    media = Media(evil_run, "/media")
+    local = render_hit(rows, media, cfg, mode="local", submit_url="/submit", token="0123abcd")
+    assert '<input type="hidden" name="token" id="token" value="0123abcd">' in local
+    for page in ((evil_run.study_dir / "hits" / "hit-001.xml").read_text(),
+                 (evil_run.study_dir / "batch_template.html").read_text(),
+                 (evil_run.study_dir / "hits" / "hit-001.html").read_text()):  # fmt: skip
+        assert 'name="token"' not in page
+    with pytest.raises(ValueError, match="only a local page"):
+        render_hit(rows, media, cfg, mode="mturk", token="0123abcd")
+
+
 def test_mturk_pages_post_their_answers_to_external_submit(evil_run):
     """The HTMLQuestion page and the batch template (inside a form like the one MTurk wraps around
     it) in Chromium. MTurk and the media host cannot be reached from here, so Playwright answers
@@ -188,7 +205,7 @@ def test_mturk_pages_post_their_answers_to_external_submit(evil_run):
                 page.keyboard.press("Enter")
             page.wait_for_selector("text=submitted")
             form = posted[-1]
-            assert form["assignmentId"] == [aid]
+            assert form["assignmentId"] == [aid] and "token" not in form  # only the study server's page has one
             answers = json.loads(form["responses"][0])
             assert [a["cid"] for a in answers] == cids and {a["choice"] for a in answers} == {6}
         assert len(posted) == 2
