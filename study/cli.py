@@ -70,6 +70,8 @@ def register(subparsers) -> None:
     s.add_argument("--host", default="127.0.0.1", help="127.0.0.1 (default) or 0.0.0.0 for the lab's network")
     s.add_argument("--port", type=int, default=8000)
     s.add_argument("--db", type=Path, help="SQLite file (default RUN/study/local.sqlite)")
+    s.add_argument("--max-connections", type=positive_int, default=1000,
+                   help="connections served at once; while more are open, requests get 503 (default 1000)")  # fmt: skip
     s.set_defaults(func=cmd_serve)
 
     e = sub.add_parser("export", help="the local server's answers as a results CSV")
@@ -152,12 +154,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from study.server import StudyServer
 
     run = _run(args.run)
-    server = StudyServer(run, _cfg(run), host=args.host, port=args.port, db=args.db)
+    server = StudyServer(run, _cfg(run), host=args.host, port=args.port, db=args.db,
+                         max_connections=args.max_connections)  # fmt: skip
     print(f"study server on {server.url}/ (answers in {server.db.path}); Ctrl-C stops it")
-    try:
-        server.serve_forever()
-    finally:
-        server.httpd.server_close()
+    server.serve_forever()
     return 0
 
 
@@ -210,11 +210,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _relative(path: Path, start: Path) -> str:
+    import os
+
+    try:
+        return Path(os.path.relpath(Path(path).resolve(), Path(start).resolve())).as_posix()
+    except ValueError:  # another drive
+        return str(path)
+
+
 def cmd_analyze(args: argparse.Namespace) -> int:
     from study.analysis import Settings, analyze, write_analysis
     from study.build import load_design_json
     from study.design import file_hash, read_manifest
-    from study.pseudonyms import load_salt
     from study.results import read_results
 
     manifest = read_manifest(args.manifest)
@@ -222,10 +230,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     params = load_design_json(design_path)["parameters"] if design_path.exists() else {}
     settings = Settings.from_dict(params, bootstrap=args.bootstrap, seed=args.seed)
     results = read_results(args.results, skip_malformed=args.skip_malformed)
-    salt = load_salt(args.manifest.parent)
-    a = analyze(manifest, results, salt, settings, skip_malformed=args.skip_malformed)
-    inputs = {"manifest": str(args.manifest), "manifest_sha256": file_hash(args.manifest),
-              "results": [str(p) for p in args.results], "settings": settings.__dict__}  # fmt: skip
+    a = analyze(manifest, results, settings, skip_malformed=args.skip_malformed)
+    # paths as seen from the output folder: a run moved or rebuilt elsewhere writes the same summary
+    inputs = {"manifest": _relative(args.manifest, args.out), "manifest_sha256": file_hash(args.manifest),
+              "results": [_relative(p, args.out) for p in args.results], "settings": settings.__dict__}  # fmt: skip
     write_analysis(a, args.out, inputs)
     if a.notes["data"] == "simulated":
         print("SIMULATED DATA: these numbers come from simulated workers, not people")
