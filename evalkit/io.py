@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -52,3 +53,97 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+# ---------------------------------------------------------------------------------------------- reading
+
+BOM = b"\xef\xbb\xbf"
+
+
+def decode_text(data: bytes, path: str | os.PathLike, first_line: int = 1) -> str:
+    """UTF-8 text of a file's bytes, under the one policy every reader follows: a UTF-8 byte-order
+    mark at the start is dropped, anything else that is not UTF-8 (or holds a NUL byte, the mark of
+    a binary file) is an :class:`~evalkit.errors.InputError` naming the file and line."""
+    from evalkit.errors import InputError
+
+    if first_line == 1 and data.startswith(BOM):
+        data = data[len(BOM) :]
+    nul = data.find(b"\x00")
+    if nul >= 0:
+        raise InputError(path, first_line + data.count(b"\n", 0, nul), None, "binary data (a NUL byte), not text")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = first_line + data.count(b"\n", 0, exc.start)
+        raise InputError(path, line, None, f"not UTF-8 text (byte 0x{data[exc.start]:02x})") from None
+
+
+def read_text(path: str | os.PathLike) -> str:
+    """A text input (config, manifest, CSV) as a string, by :func:`decode_text`'s policy; a missing
+    or unreadable file is one line too."""
+    from evalkit.errors import InputError
+
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise InputError(path, None, None, "no such file") from None
+    except OSError as exc:
+        raise InputError(path, None, None, f"cannot read: {exc.strerror or exc}") from None
+    return decode_text(data, path)
+
+
+def parse_json(text: str, path: str | os.PathLike, line: int | None = None) -> object:
+    """JSON from ``text``, strictly: NaN and Infinity are refused, and so is nesting too deep to
+    parse (which ends in a RecursionError otherwise); errors name ``path`` and the line."""
+    import json
+
+    from evalkit.errors import InputError
+
+    def constant(name: str) -> float:
+        raise ValueError(f"{name} is not a number JSON allows")
+
+    try:
+        return json.loads(text, parse_constant=constant)
+    except json.JSONDecodeError as exc:
+        where = exc.lineno if line is None else line
+        raise InputError(path, where, None, f"malformed JSON: {exc.msg} (column {exc.colno})") from None
+    except RecursionError:
+        raise InputError(path, line, None, "malformed JSON: nested too deeply") from None
+    except ValueError as exc:  # a parse_constant refusal, or an integer of more digits than Python reads
+        raise InputError(path, line, None, f"malformed JSON: {exc}") from None
+
+
+def read_json(path: str | os.PathLike) -> object:
+    """A JSON file by :func:`read_text` and :func:`parse_json`."""
+    return parse_json(read_text(path), path)
+
+
+# ---------------------------------------------------------------------------------------------- leftovers
+
+# temp_beside's names: ".<target name>.<8 random characters><suffix starting .tmp>"
+_TEMP_NAME = re.compile(r"\..+\.[A-Za-z0-9_]{8}\.tmp(\.[A-Za-z0-9]+)?")
+
+
+def is_leftover(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is named as :func:`temp_beside` names its temporary files."""
+    return _TEMP_NAME.fullmatch(Path(path).name) is not None
+
+
+def remove_leftovers(folder: str | os.PathLike, *, recursive: bool = True, names: tuple[str, ...] = ()) -> int:
+    """Delete the temporary files a killed run left in ``folder`` (and below, if ``recursive``);
+    with ``names``, only those of these target files. A stage calls this for its own outputs
+    before it starts, when no other writer of them runs. Returns how many went."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    found = folder.rglob(".*.tmp*") if recursive else folder.glob(".*.tmp*")
+    gone = 0
+    for p in found:
+        if not is_leftover(p) or not p.is_file() or p.is_symlink():
+            continue
+        if names and not any(p.name.startswith(f".{n}.") for n in names):
+            continue
+        with contextlib.suppress(FileNotFoundError):
+            p.unlink()
+            gone += 1
+    return gone

@@ -16,10 +16,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from evalkit.config import Key, read_section, register_section
 from evalkit.errors import EvalkitError
 from evalkit.run import RunFolder
 
 STUDY_MODES = ("simulate", "collect", "local", "none")
+register_section("pipeline", {"render": Key(bool, True), "study": Key(str, "simulate", choices=STUDY_MODES)})
 
 
 @dataclass
@@ -91,9 +93,7 @@ def run_pipeline(config: str | Path, *, folder: str | Path | None = None, worker
     from evalkit.config import load_config
 
     cfg = load_config(config, folder=folder)  # checks the whole config before any stage starts
-    sec = cfg.section("pipeline")
-    settings = {"render": sec.get("render", bool, default=True),
-                "study": sec.get("study", str, default="simulate", choices=STUDY_MODES)}  # fmt: skip
+    settings = read_section(cfg.path, "pipeline")
     run = RunFolder(cfg.folder)
     stages = stages_for(Path(cfg.path), run, settings, workers)
     t_all = time.perf_counter()

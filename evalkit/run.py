@@ -35,8 +35,49 @@ def set_id(floor_plan_id: str, variation: int) -> str:
 
 
 def safe_name(text: str) -> str:
-    """A file-name-safe form of an id: ``bedroom-0012/full/07`` -> ``bedroom-0012__full__07``."""
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", text.replace("/", "__")).strip("_") or "item"
+    """A file-name-safe form of an id: ``bedroom-0012/full/07`` -> ``bedroom-0012__full__07``; it
+    follows :data:`NAME` (so never ``.`` or ``..``)."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text.replace("/", "__")).strip("_").lstrip(".-_") or "item"
+
+
+# Names of runs and sources, and every file name made from an id: a letter or digit first (so never
+# "." or ".." or a hidden file), then letters, digits, ".", "_" or "-"; never a path.
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,199}")
+
+
+def check_name(name: object, what: str = "name") -> str:
+    """``name`` if it follows :data:`NAME`, else an :class:`EvalkitError` saying so."""
+    if not isinstance(name, str) or not NAME.fullmatch(name):
+        raise EvalkitError(f"{what} {name!r}: use a letter or digit first, then letters, digits, '.', '_' "
+                           "or '-' (at most 200 characters)")  # fmt: skip
+    return name
+
+
+def within(parent: str | Path, *names: str, what: str = "name") -> Path:
+    """``parent/names[0]/names[1]...``, the one way every stage builds a path from a name: each part
+    must follow :data:`NAME`, and the path (symbolic links followed) must lie inside ``parent``, so
+    nothing is ever written or deleted outside it."""
+    parent = Path(parent)
+    path = parent.joinpath(*(check_name(n, what) for n in names))
+    base = parent.resolve()
+    target = path.resolve()
+    if target == base or not target.is_relative_to(base):
+        raise EvalkitError(f"{path}: lies outside {parent}; nothing is written or deleted there")
+    return path
+
+
+def file_names(ids: list[str], what: str = "floor plan ids") -> dict[str, str]:
+    """``id -> safe_name(id)``; two ids that give one file name (``room 1``, ``room_1``) would
+    overwrite each other, so they are an :class:`EvalkitError` naming both."""
+    seen: dict[str, str] = {}
+    out: dict[str, str] = {}
+    for i in ids:
+        name = safe_name(i)
+        if name in seen and seen[name] != i:
+            raise EvalkitError(f"{what} {seen[name]!r} and {i!r} give the same file name {name!r}; rename one")
+        seen[name] = i
+        out[i] = name
+    return out
 
 
 @dataclass(frozen=True)
@@ -83,12 +124,16 @@ class RunFolder:
     def report_dir(self) -> Path:
         return self.root / "report"
 
+    def source_dir(self, source: str) -> Path:
+        """``layouts/<source>``, checked by :func:`within` (the folder a changed source deletes)."""
+        return within(self.layouts_dir, source, what="source name")
+
     def layouts_path(self, source: str, floor_plan_id: str) -> Path:
-        return self.layouts_dir / source / f"{safe_name(floor_plan_id)}.jsonl"
+        return within(self.layouts_dir, source, f"{safe_name(floor_plan_id)}.jsonl", what="source name")
 
     def render_stem(self, source: str, layout_id: str) -> Path:
         """``renders/<source>/<safe layout id>``; add ``.mp4``, ``.png`` ... for each output."""
-        return self.renders_dir / source / safe_name(layout_id)
+        return within(self.renders_dir, source, safe_name(layout_id), what="source name")
 
     def sources(self) -> list[str]:
         """Sources that have layouts, ground truth first."""
@@ -108,14 +153,19 @@ class RunFolder:
 
 
 def load_toml(path: str | Path) -> dict[str, Any]:
-    """Read a TOML file; a missing file or a syntax error is one line naming the file (and line)."""
+    """Read a TOML file; a missing file, bytes that are not UTF-8 text (a leading byte-order mark is
+    dropped, as by every reader) or a syntax error is one line naming the file (and line)."""
+    from evalkit.io import read_text
+
     path = Path(path)
+    text = read_text(path)
     try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise EvalkitError(f"{path}: no such file") from None
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
+        raise EvalkitError(f"{path}: {exc}") from None
+    except RecursionError:
+        raise EvalkitError(f"{path}: nested too deeply") from None
+    except ValueError as exc:  # e.g. an integer of more digits than Python reads
         raise EvalkitError(f"{path}: {exc}") from None
 
 

@@ -10,6 +10,7 @@ packages add theirs through the entry-point group ``evalkit.samplers``. A config
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import importlib
 import inspect
@@ -68,7 +69,9 @@ def resolve(name: str) -> type:
     """The sampler class registered as ``name``; an unknown name lists the known ones."""
     known = _known()
     if name not in known and ":" not in name:
-        raise EvalkitError(f"unknown sampler {name!r}; known samplers: {', '.join(sorted(known))}")
+        close = difflib.get_close_matches(name, list(known), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise EvalkitError(f"unknown sampler {name!r}{hint}; known samplers: {', '.join(sorted(known))}")
     target = known.get(name, name)  # "package.module:Class" names a sampler class directly
     if isinstance(target, str):
         module, _, attr = target.partition(":")
@@ -96,7 +99,9 @@ def build(name: str, options: Mapping[str, Any] | None = None, *, where: str = "
     unknown = [k for k in options if k not in sig.parameters] if not (accepts_any or factory) else []
     prefix = f"{where}: " if where else ""
     if unknown:
-        raise EvalkitError(f"{prefix}sampler {name!r} has no option {unknown[0]!r}; "
+        close = difflib.get_close_matches(unknown[0], allowed, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise EvalkitError(f"{prefix}sampler {name!r} has no option {unknown[0]!r}{hint}; "
                            f"its options: {', '.join(allowed) or '(none)'}")  # fmt: skip
     try:
         sampler = factory(options, context or SamplerContext()) if factory else cls(**options)

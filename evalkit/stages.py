@@ -21,11 +21,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from evalkit.config import Key, register_section
 from evalkit.errors import EvalkitError
 from evalkit.io import atomic_write
 from evalkit.run import GROUND_TRUTH, RunFolder, set_id
 
 VOLATILE_META = ("time_s",)  # wall-clock facts go to the run log, so layout files are reproducible
+
+# [filter] threshold: the overlap share of the smaller footprint that discards a set (unset: the
+# rule's own, evalkit.collisions.THRESHOLD)
+register_section("filter", {"threshold": Key(float, None, above=0.0, maximum=1.0, unit="(a share)")})
 
 
 def _hash_bytes(*chunks: bytes) -> str:
@@ -264,8 +269,11 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
     if not manifest.get("generate", {}).get("complete"):
         raise EvalkitError(f"{run.root}: the generate stage has not finished; run `evalkit generate CONFIG` first")
     if threshold is None:
-        cfg_filter = run.config().get("filter", {}) if run.config_path.exists() else {}
-        threshold = float(cfg_filter.get("threshold", collisions.THRESHOLD))
+        from evalkit.config import read_section
+
+        threshold = read_section(run.config_path, "filter")["threshold"]
+    if threshold is None:
+        threshold = collisions.THRESHOLD
     data = _read_run_layouts(run)
     sources = list(data)
     if GROUND_TRUTH not in data:
@@ -374,7 +382,7 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from evalkit.arguments import positive_int
+    from evalkit.arguments import positive_int, share
 
     g = sub.add_parser("generate", help="every source's layouts for the split's floor plans")
     g.add_argument("config", type=Path, help="run configuration (TOML)")
@@ -385,7 +393,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     f = sub.add_parser("filter", help="form comparison sets and drop those with intersections")
     f.add_argument("run", type=Path)
-    f.add_argument("--threshold", type=float, help="overlap share of the smaller footprint (default 0.2)")
+    f.add_argument("--threshold", type=share, help="overlap share of the smaller footprint (default 0.2)")
     f.set_defaults(func=_cmd_filter)
 
 

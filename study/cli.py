@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from evalkit.arguments import Parser, positive_int
+from evalkit.arguments import Parser, port, positive_int
 from evalkit.errors import EvalkitError
 
 
@@ -68,7 +68,7 @@ def register(subparsers) -> None:
     s = sub.add_parser("serve", help="the HITs on a local web server for an in-lab study")
     s.add_argument("run", type=Path)
     s.add_argument("--host", default="127.0.0.1", help="127.0.0.1 (default) or 0.0.0.0 for the lab's network")
-    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--port", type=port, default=8000)
     s.add_argument("--db", type=Path, help="SQLite file (default RUN/study/local.sqlite)")
     s.set_defaults(func=cmd_serve)
 

@@ -12,6 +12,7 @@ from decimal import Decimal, InvalidOperation
 from pathlib import Path
 from typing import Any
 
+from evalkit.config import register_section, unknown
 from evalkit.errors import EvalkitError
 
 SANDBOX_SUBMIT = "https://workersandbox.mturk.com/mturk/externalSubmit"
@@ -74,6 +75,10 @@ _INTS_NONNEG = ("min_approval_rate", "min_approved", "auto_approval_delay_second
 _STRINGS = ("sentinel_source", "title", "description", "keywords", "media_base_url")
 _BOOLS = ("masters", "sandbox")
 _SHARES = ("consistency_share", "sentinel_fail_share")
+# sane bounds: far beyond any real study, small enough that a typo fails at once instead of running on
+_MAXIMUM = {"sets": 100_000, "workers": 10_000, "repetitions": 100, "pairs_per_hit": 1_000, "bootstrap": 1_000_000,
+            "consistency_points": 100, "min_approved": 10**9, "lifetime_seconds": 366 * 86400,
+            "duration_seconds": 366 * 86400, "auto_approval_delay_seconds": 366 * 86400}  # fmt: skip
 
 
 def parse_study_config(section: dict[str, Any] | None, where: str = "config.toml") -> StudyConfig:
@@ -87,7 +92,7 @@ def parse_study_config(section: dict[str, Any] | None, where: str = "config.toml
 
     for key, value in section.items():
         if key not in known:
-            raise bad(key, f"unknown option (known: {', '.join(sorted(known))})")
+            raise bad(key, unknown("option", key, sorted(known)))
         if key in _INTS_POSITIVE + _INTS_NONNEG or key == "seed":
             if isinstance(value, bool) or not isinstance(value, int):
                 raise bad(key, f"expected a whole number, got {value!r}")
@@ -95,6 +100,8 @@ def parse_study_config(section: dict[str, Any] | None, where: str = "config.toml
                 raise bad(key, f"must be positive, got {value}")
             if key in _INTS_NONNEG and value < 0:
                 raise bad(key, f"must be >= 0, got {value}")
+            if value > _MAXIMUM.get(key, 2**63 - 1):
+                raise bad(key, f"must be <= {_MAXIMUM.get(key, 2**63 - 1)}, got {value}")
         elif key == "sentinels":
             if isinstance(value, bool):
                 value = 2 if value else 0
@@ -121,8 +128,10 @@ def parse_study_config(section: dict[str, Any] | None, where: str = "config.toml
         elif key in _SHARES or key == "min_seconds":
             if isinstance(value, bool) or not isinstance(value, int | float):
                 raise bad(key, f"expected a number, got {value!r}")
+            if not -1 <= value <= 86400:  # a share, or seconds per comparison; compared before float()
+                raise bad(key, f"out of range, got {value}")
             value = float(value)
-            if value < 0 or (key in _SHARES and value > 1):
+            if not value >= 0 or (key in _SHARES and value > 1):
                 raise bad(key, f"out of range, got {value}")
         out[key] = value
     cfg = StudyConfig(**out)
@@ -156,3 +165,11 @@ def load_study_config(config_path: Path) -> StudyConfig:
     if not isinstance(section, dict):
         raise EvalkitError(f"{config_path}: [study] must be a table")
     return parse_study_config(section, where=str(config_path))
+
+
+def _check_section(section) -> None:
+    """The run config's ``[study]`` section, checked as the study stages will read it."""
+    parse_study_config(section.values, where=str(section.path))
+
+
+register_section("study", {f.name: None for f in fields(StudyConfig)}, _check_section)

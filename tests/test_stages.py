@@ -134,7 +134,7 @@ def test_dask_cluster_gives_the_same_files(tmp_path):
 @pytest.mark.parametrize(
     "text,expected",
     [
-        ('[sources.x]\nsampler = "atis"\n', "unknown sampler 'atis'; known samplers: "),
+        ('[sources.x]\nsampler = "atis"\n', "unknown sampler 'atis' (did you mean 'atiss'?); known samplers: "),
         ('[sources.x]\nsampler = "atiss"\nconfig = "c.yaml"\nweights = "w.pt"\nstats = "s.txt"\n',
          "ATISS config file not found"),
         ('[sources.x]\nsampler = "retrieval"\nbogus = 1\n', "has no option 'bogus'"),
@@ -155,7 +155,7 @@ def test_bad_sources_fail_before_any_work(tmp_path, capsys, text, expected):
         ('[generate]\nvariations = "20"\n[sources.r]\nsampler = "random"\n',
          "bad.toml:2: generate.variations: must be int"),
         ('[data]\nkind = "synthetic"\nrooms = 0\n[sources.r]\nsampler = "random"\n',
-         "bad.toml:3: data.rooms: must be >= 1"),
+         "bad.toml:3: data.rooms: must be within 1..100000, got 0"),
         ('[data]\nkind = "csv"\n[sources.r]\nsampler = "random"\n', "bad.toml:2: data.kind: must be one of"),
         ('[sources.r]\nseed = 1\n', "bad.toml:1: sources.r: missing key 'sampler'"),
         ('[run\nname = 1\n', "bad.toml: Expected ']'"),

@@ -22,12 +22,15 @@ from typing import Any
 
 import numpy as np
 
+from evalkit.config import register_section, unknown
 from evalkit.errors import EvalkitError, InputError
 from evalkit.executor import Executor, worker_state
 from evalkit.layout import Layout, parse_layout, read_layouts
 from evalkit.run import RunFolder, choose_study_sets, layout_id, safe_name
 
 FORMATS = ("mp4", "gif", "webp", "glb")
+MAX_FRAMES = 3600  # five minutes at 12 frames a second
+MAX_TOP_EXTENT = 1000.0  # metres; the layout format's coordinate bound
 
 
 @dataclass(frozen=True)
@@ -81,12 +84,16 @@ class RenderOptions:
         for key in ("style", "top_style"):
             if getattr(self, key) not in STYLES:
                 raise bad(key, f"unknown style {getattr(self, key)!r}; known: {', '.join(STYLES)}")
+        if not 1 <= self.frames <= MAX_FRAMES:
+            raise bad("frames", f"must be within 1..{MAX_FRAMES}, got {self.frames}")
+        if not -360.0 <= self.start <= 360.0:
+            raise bad("start", f"must be within -360..360 degrees, got {self.start}")
         if not 0 < self.fps <= 120:
             raise bad("fps", f"must be within (0, 120], got {self.fps}")
         if not 0 <= self.crf <= 51:
             raise bad("crf", f"must be within 0..51, got {self.crf}")
-        if self.top_extent is not None and self.top_extent <= 0:
-            raise bad("top_extent", f"must be positive, got {self.top_extent}")
+        if self.top_extent is not None and not 0 < self.top_extent <= MAX_TOP_EXTENT:
+            raise bad("top_extent", f"must be within (0, {MAX_TOP_EXTENT:g}] metres, got {self.top_extent}")
         try:
             _ = self.orbit
         except EvalkitError as exc:
@@ -108,7 +115,7 @@ class RenderOptions:
             if key == "size":  # one size is a common way to say it
                 key, value = "sizes", [value]
             if key not in types:
-                raise EvalkitError(f"{where}: unknown key {key!r}; known: size, {', '.join(types)}")
+                raise EvalkitError(f"{where}: {unknown('key', key, ['size', *types])}")
             kw[key] = _coerce(key, value, where)
             if key in ("future_dir", "model_info", "cache_dir") and base is not None and kw[key]:
                 kw[key] = str((base / kw[key]).resolve()) if not os.path.isabs(kw[key]) else kw[key]
@@ -120,6 +127,14 @@ class RenderOptions:
 
     def with_overrides(self, **changes: Any) -> RenderOptions:
         return replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+def _check_section(section) -> None:
+    """The run config's ``[render]`` section, checked as ``evalkit render`` will read it."""
+    RenderOptions.from_mapping(section.values, f"{section.path} [render]", base=Path(section.path).parent)
+
+
+register_section("render", {"size": None, **{f.name: None for f in fields(RenderOptions)}}, _check_section)
 
 
 def _coerce(key: str, value: Any, where: str) -> Any:
