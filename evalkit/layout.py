@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from evalkit.errors import InputError
-from evalkit.io import atomic_write
+from evalkit.io import atomic_write, decode_text, parse_json
 
 SCHEMA = "evalkit.layout/1"
 
@@ -238,7 +238,12 @@ def _segments_cross(p1, p2, p3, p4) -> bool:
 
 
 def _self_intersection(v: Sequence[tuple[float, float]]) -> tuple[int, int] | None:
+    """The first pair of non-neighbouring edges ``(i, j)``, ``i < j``, that share a point, or ``None``.
+    Small polygons (almost every room) go pair by pair; larger ones in vectorised chunks of pairs,
+    with the same arithmetic, so both give the same answer (tests compare them)."""
     n = len(v)
+    if n > _LOOP_VERTICES:
+        return _self_intersection_vectorised(v)
     for i in range(n):
         for j in range(i + 1, n):
             if j == i + 1 or (i == 0 and j == n - 1):
@@ -248,19 +253,72 @@ def _self_intersection(v: Sequence[tuple[float, float]]) -> tuple[int, int] | No
     return None
 
 
+_LOOP_VERTICES = 32  # up to here the plain loop is faster than numpy's per-call overhead
+_PAIR_CHUNK = 1 << 16
+
+
+def _self_intersection_vectorised(v: Sequence[tuple[float, float]]) -> tuple[int, int] | None:
+    import numpy as np
+
+    def orient(a, b, c):
+        val = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        return np.where(np.abs(val) < 1e-12, 0.0, np.sign(val))
+
+    def on_seg(a, b, c):
+        return ((np.minimum(a[:, 0], b[:, 0]) - 1e-12 <= c[:, 0]) & (c[:, 0] <= np.maximum(a[:, 0], b[:, 0]) + 1e-12)
+                & (np.minimum(a[:, 1], b[:, 1]) - 1e-12 <= c[:, 1])
+                & (c[:, 1] <= np.maximum(a[:, 1], b[:, 1]) + 1e-12))  # fmt: skip
+
+    n = len(v)
+    start = np.asarray(v, dtype=np.float64)
+    end = np.roll(start, -1, axis=0)  # edge k runs from vertex k to vertex k + 1
+    first, second = np.triu_indices(n, k=2)  # in the loop's order: by i, then by j
+    keep = ~((first == 0) & (second == n - 1))
+    first, second = first[keep], second[keep]
+    for s in range(0, len(first), _PAIR_CHUNK):
+        i, j = first[s : s + _PAIR_CHUNK], second[s : s + _PAIR_CHUNK]
+        p1, p2, p3, p4 = start[i], end[i], start[j], end[j]
+        o1, o2, o3, o4 = orient(p1, p2, p3), orient(p1, p2, p4), orient(p3, p4, p1), orient(p3, p4, p2)
+        proper = (o1 != o2) & (o3 != o4) & (o1 != 0) & (o2 != 0) & (o3 != 0) & (o4 != 0)
+        touch = ((o1 == 0) & on_seg(p1, p2, p3)) | ((o2 == 0) & on_seg(p1, p2, p4)) | \
+            ((o3 == 0) & on_seg(p3, p4, p1)) | ((o4 == 0) & on_seg(p3, p4, p2))  # fmt: skip
+        hit = np.flatnonzero(proper | touch)
+        if hit.size:
+            return int(i[hit[0]]), int(j[hit[0]])
+    return None
+
+
 # ----------------------------------------------------------------------------------------------
 # JSON Lines reader and writer
 
 
-def _number(value: Any, path: str, line: int, fld: str, *, min_value: float | None = None) -> float:
+# Plausible physical ranges: every number is checked against one before anything uses it, so a value
+# such as 1e308 (which overflows to inf and NaN in a float32 batch) is refused by name.
+COORD_LIMIT = 1000.0  # metres: |x|, |y| of object centres and floor-plan vertices
+SIZE_LIMIT = 100.0  # metres: w, d and h are within (0, SIZE_LIMIT]
+THETA_LIMIT = 4 * math.pi  # radians: two turns either way
+# Caps per layout, far above real rooms (3D-FRONT's largest have a few dozen objects), and below what
+# makes the checks slow (the floor-plan check is vectorised) or scoring's pairwise tensors large.
+MAX_VERTICES = 1000
+MAX_OBJECTS = 256
+MAX_LINE_BYTES = 16 * 2**20  # one layout's line
+
+
+def _number(value: Any, path: str, line: int, fld: str, *, limit: float, positive: bool = False,
+            unit: str = "m") -> float:  # fmt: skip
+    """``value`` as a float within ``[-limit, limit]`` (``(0, limit]`` if ``positive``)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(path, line, fld, f"must be a number, got {json.dumps(value)}")
-    value = float(value)
-    if not math.isfinite(value):
+        raise InputError(path, line, fld, f"must be a number, got {json.dumps(value)[:40]}")
+    if isinstance(value, float) and not math.isfinite(value):
         raise InputError(path, line, fld, f"must be finite, got {value}")
-    if min_value is not None and value < min_value:
-        raise InputError(path, line, fld, f"must be >= {min_value:g}, got {value:g}")
-    return value
+    low = 0.0 if positive else -limit
+    # compared before float(), so a 400-digit integer is out of range rather than an overflow
+    if not (low < value if positive else low <= value) or value > limit:
+        digits = len(str(value))
+        shown = f"{value:g}" if isinstance(value, float) or digits <= 24 else f"a {digits}-digit number"
+        span = f"(0, {limit:g}]" if positive else f"[{-limit:g}, {limit:g}]"
+        raise InputError(path, line, fld, f"must be within {span} {unit}, got {shown}")
+    return float(value)
 
 
 def _parse_object(obj: Any, path: str, line: int, fld: str) -> Object:
@@ -270,16 +328,20 @@ def _parse_object(obj: Any, path: str, line: int, fld: str) -> Object:
     if not isinstance(cat, str) or cat not in CATEGORY_ID or cat == "room":
         known = ", ".join(CATEGORIES[1:])
         hint = " (the room is the floor plan)" if cat == "room" else f"; known: {known}"
-        raise InputError(path, line, f"{fld}.category", f"unknown category {json.dumps(cat)}{hint}")
+        raise InputError(path, line, f"{fld}.category", f"unknown category {json.dumps(cat)[:40]}{hint}")
     vals = {}
     for key in ("x", "y", "w", "d", "theta"):
         if key not in obj:
             raise InputError(path, line, f"{fld}.{key}", "missing")
-        vals[key] = _number(obj[key], path, line, f"{fld}.{key}",
-                            min_value=0.0 if key in ("w", "d") else None)  # fmt: skip
+        if key == "theta":
+            vals[key] = _number(obj[key], path, line, f"{fld}.theta", limit=THETA_LIMIT, unit="radians")
+        elif key in ("w", "d"):
+            vals[key] = _number(obj[key], path, line, f"{fld}.{key}", limit=SIZE_LIMIT, positive=True)
+        else:
+            vals[key] = _number(obj[key], path, line, f"{fld}.{key}", limit=COORD_LIMIT)
     h = obj.get("h")
     if h is not None:
-        h = _number(h, path, line, f"{fld}.h", min_value=0.0)
+        h = _number(h, path, line, f"{fld}.h", limit=SIZE_LIMIT, positive=True)
     return Object(cat, h=h, **vals)
 
 
@@ -299,12 +361,15 @@ def parse_layout(record: Any, path: str = "<memory>", line: int = 1) -> Layout:
     fp = record.get("floor_plan")
     if not isinstance(fp, dict) or not isinstance(fp.get("vertices"), list):
         raise InputError(path, line, "floor_plan.vertices", "must be a list of [x, y] pairs")
+    if len(fp["vertices"]) > MAX_VERTICES:
+        raise InputError(path, line, "floor_plan.vertices",
+                         f"at most {MAX_VERTICES} vertices, got {len(fp['vertices'])}")  # fmt: skip
     verts = []
     for i, p in enumerate(fp["vertices"]):
         f = f"floor_plan.vertices[{i}]"
         if not isinstance(p, list) or len(p) != 2:
-            raise InputError(path, line, f, f"must be an [x, y] pair, got {json.dumps(p)}")
-        verts.append((_number(p[0], path, line, f), _number(p[1], path, line, f)))
+            raise InputError(path, line, f, f"must be an [x, y] pair, got {json.dumps(p)[:40]}")
+        verts.append((_number(p[0], path, line, f, limit=COORD_LIMIT), _number(p[1], path, line, f, limit=COORD_LIMIT)))
     plan = FloorPlan(tuple(verts))
     problem = plan.problem()
     if problem:
@@ -312,6 +377,8 @@ def parse_layout(record: Any, path: str = "<memory>", line: int = 1) -> Layout:
     objs = record.get("objects")
     if not isinstance(objs, list):
         raise InputError(path, line, "objects", "must be a list")
+    if len(objs) > MAX_OBJECTS:
+        raise InputError(path, line, "objects", f"at most {MAX_OBJECTS} objects per layout, got {len(objs)}")
     objects = tuple(_parse_object(o, path, line, f"objects[{i}]") for i, o in enumerate(objs))
     meta = record.get("meta", {})
     if not isinstance(meta, dict):
@@ -320,32 +387,38 @@ def parse_layout(record: Any, path: str = "<memory>", line: int = 1) -> Layout:
 
 
 def iter_layouts(path: str | os.PathLike) -> Iterator[Layout]:
-    """Yield the layouts of a ``.jsonl`` file in order, validating each line (blank lines skip)."""
+    """Yield the layouts of a ``.jsonl`` file in order, validating each line (blank lines skip).
+    The text follows :func:`evalkit.io.decode_text` (UTF-8; a leading byte-order mark is dropped)."""
     p = str(path)
     try:
-        fh = open(p, encoding="utf-8")  # noqa: SIM115 - closed by the with-block below
+        fh = open(p, "rb")  # noqa: SIM115 - closed by the with-block below
     except FileNotFoundError:
         raise InputError(p, None, None, "no such file") from None
     except OSError as exc:
         raise InputError(p, None, None, f"cannot read: {exc.strerror}") from None
     with fh:
-        for lineno, text in enumerate(fh, start=1):
+        lineno = 0
+        while True:
+            try:
+                data = fh.readline(MAX_LINE_BYTES + 1)
+            except OSError as exc:  # a folder, say
+                raise InputError(p, None, None, f"cannot read: {exc.strerror}") from None
+            if not data:
+                break
+            lineno += 1
+            if len(data) > MAX_LINE_BYTES:
+                raise InputError(p, lineno, None, f"line longer than {MAX_LINE_BYTES // 2**20} MiB")
+            text = decode_text(data, p, lineno)
             if not text.strip():
                 continue
-            try:
-                record = json.loads(text, parse_constant=_reject_constant)
-            except ValueError as exc:
-                raise InputError(p, lineno, None, f"malformed JSON: {exc}") from None
-            yield parse_layout(record, p, lineno)
-
-
-def _reject_constant(name: str) -> float:
-    raise ValueError(f"{name} is not a number JSON allows")
+            yield parse_layout(parse_json(text, p, lineno), p, lineno)
 
 
 def read_layouts(path: str | os.PathLike) -> list[Layout]:
-    """Read and validate every layout of a file; duplicate ids are an error."""
+    """Read and validate every layout of a file; no layouts at all, or duplicate ids, are an error."""
     layouts = list(iter_layouts(path))
+    if not layouts:
+        raise InputError(str(path), None, None, "no layouts (the file is empty or blank)")
     seen: dict[str, int] = {}
     for i, lay in enumerate(layouts):
         if lay.id in seen:

@@ -23,8 +23,8 @@ from typing import Any
 
 from evalkit.config import Key, register_section
 from evalkit.errors import EvalkitError
-from evalkit.io import atomic_write
-from evalkit.run import GROUND_TRUTH, RunFolder, set_id
+from evalkit.io import atomic_write, remove_leftovers
+from evalkit.run import GROUND_TRUTH, RunFolder, file_names, set_id
 
 VOLATILE_META = ("time_s",)  # wall-clock facts go to the run log, so layout files are reproducible
 
@@ -62,12 +62,38 @@ def versions() -> dict[str, str]:
 
 
 def read_manifest(run: RunFolder) -> dict[str, Any]:
-    if not run.manifest_path.exists():
+    """The run's ``manifest.json`` (empty when there is none yet), with the shape the stages read
+    checked; anything else is one line saying to remove it and start the run afresh."""
+    from evalkit.config import MAX_VARIATIONS
+    from evalkit.io import read_json
+
+    path = run.manifest_path
+    if not path.exists():
         return {}
+
+    def bad(message: str) -> EvalkitError:
+        return EvalkitError(f"{path}: {message}; remove it to start the run afresh")
+
     try:
-        return json.loads(run.manifest_path.read_text())
-    except ValueError as exc:
-        raise EvalkitError(f"{run.manifest_path}: not valid JSON ({exc}); remove it to start the run afresh") from None
+        manifest = read_json(path)
+    except EvalkitError as exc:
+        raise bad(str(exc).removeprefix(f"{path}: ").removeprefix(f"{path}:")) from None
+    if not isinstance(manifest, dict):
+        raise bad(f"must hold a JSON object, got {type(manifest).__name__}")
+    for stage, entry in manifest.items():
+        if stage in ("generate", "filter", "score", "data", "versions") and not isinstance(entry, dict):
+            raise bad(f"{stage}: must be an object, got {json.dumps(entry)[:40]}")
+    gen = manifest.get("generate", {})
+    checks = {"sources": lambda v: isinstance(v, dict) and all(isinstance(h, str) for h in v.values()),
+              "variations": lambda v: type(v) is int and 1 <= v <= MAX_VARIATIONS,
+              "complete": lambda v: isinstance(v, bool),
+              "not_in_sets": lambda v: isinstance(v, list) and all(isinstance(n, str) for n in v)}  # fmt: skip
+    for key, ok in checks.items():
+        if key in gen and not ok(gen[key]):
+            raise bad(f"generate.{key}: unexpected value {json.dumps(gen[key])[:40]}")
+    if gen.get("complete") and "variations" not in gen:
+        raise bad("generate.variations: missing")
+    return manifest
 
 
 def write_manifest(run: RunFolder, manifest: dict[str, Any]) -> None:
@@ -185,9 +211,14 @@ def _generate(cfg, executor, progress: bool) -> RunFolder:
     ids = [c.id for c in conditions]
     if len(set(ids)) != len(ids):
         raise EvalkitError(f"{cfg.path}: [data] has duplicate floor plan ids")
-
+    file_names(ids)  # two ids that would share one file are refused, naming both
     run = RunFolder(cfg.folder)
+    for src, _, _ in specs:
+        run.source_dir(src.name)  # every folder this stage writes or deletes lies inside the run
+
     run.root.mkdir(parents=True, exist_ok=True)
+    remove_leftovers(run.layouts_dir)  # what a killed run left half-written
+    remove_leftovers(run.root, recursive=False, names=("manifest.json", "config.toml"))
     manifest = read_manifest(run)
     data_hash = _hash_bytes(*(lay.dumps().encode() for lay in layouts))
     src_hashes = manifest.get("generate", {}).get("sources", {})
@@ -198,7 +229,7 @@ def _generate(cfg, executor, progress: bool) -> RunFolder:
         new_hashes[src.name] = _hash_bytes(key.encode())
         if src_hashes.get(src.name) not in (None, new_hashes[src.name]):
             # this source's settings changed: its old layouts are stale
-            shutil.rmtree(run.layouts_dir / src.name, ignore_errors=True)
+            shutil.rmtree(run.source_dir(src.name), ignore_errors=True)
     if run.config_path.exists() is False or run.config_path.read_bytes() != Path(cfg.path).read_bytes():
         with atomic_write(run.config_path, "wb") as fh:
             fh.write(Path(cfg.path).read_bytes())
@@ -275,6 +306,7 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
     if threshold is None:
         threshold = collisions.THRESHOLD
     data = _read_run_layouts(run)
+    remove_leftovers(run.root, recursive=False, names=("sets.csv",))
     sources = list(data)
     if GROUND_TRUTH not in data:
         raise EvalkitError(f"{run.root}: no ground-truth layouts")
@@ -360,6 +392,7 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
     files = sorted(str(p) for p in run.layouts_dir.rglob("*.jsonl"))
     if not files:
         raise EvalkitError(f"{run.layouts_dir}: no layouts; run `evalkit generate CONFIG` first")
+    remove_leftovers(run.root, recursive=False, names=("scores.csv",))
     chunks = [files[i : i + 16] for i in range(0, len(files), 16)]
     rows: list[dict] = []
     with Executor(workers, scheduler) as ex:

@@ -17,9 +17,10 @@ import jinja2
 import pandas as pd
 
 from evalkit import plot
-from evalkit.io import atomic_write
+from evalkit.io import atomic_write, remove_leftovers
 from evalkit.layout import read_layouts
 from evalkit.run import GROUND_TRUTH, RunFolder, choose_study_sets, layout_id, safe_name
+from evalkit.stages import read_manifest
 from reports import figures, tables
 
 
@@ -64,8 +65,9 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     out = run.report_dir
     (out / "figures").mkdir(parents=True, exist_ok=True)
     (out / "tables").mkdir(parents=True, exist_ok=True)
+    remove_leftovers(out)  # what a killed report left half-written
     cfg = run.config() if run.config_path.exists() else {}
-    manifest = json.loads(run.manifest_path.read_text()) if run.manifest_path.exists() else {}
+    manifest = read_manifest(run)
 
     scores = tables.read_scores(run)
     sets = pd.read_csv(run.sets_csv, keep_default_na=False) if run.sets_csv.exists() else None

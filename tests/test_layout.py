@@ -81,7 +81,7 @@ def _bad(path, mutate):
     [
         (lambda r: r["objects"][0].update(category="sofa_bed"), "objects[0].category", "unknown category"),
         (lambda r: r["objects"][0].update(category="room"), "objects[0].category", "floor plan"),
-        (lambda r: r["objects"][0].update(w=-0.5), "objects[0].w", "must be >= 0"),
+        (lambda r: r["objects"][0].update(w=-0.5), "objects[0].w", "must be within (0, 100] m, got -0.5"),
         (lambda r: r["objects"][0].update(x="1"), "objects[0].x", "must be a number"),
         (lambda r: r["objects"][0].pop("theta"), "objects[0].theta", "missing"),
         (lambda r: r.update(schema="evalkit.layout/2"), "schema", "expected"),

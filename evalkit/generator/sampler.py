@@ -161,7 +161,7 @@ def sample_to_folder(sampler: LayoutEnhancerSampler, conditions: Sequence[Condit
     files). Returns a one-paragraph summary.
     """
     from evalkit.layout import read_layouts, write_layouts
-    from evalkit.run import safe_name
+    from evalkit.run import file_names, within
 
     out = Path(out)
     t0 = time.perf_counter()
@@ -169,11 +169,12 @@ def sample_to_folder(sampler: LayoutEnhancerSampler, conditions: Sequence[Condit
         layouts = sampler.sample_unconditional(n, seed=seed)
         write_layouts(out / "unconditional.jsonl", layouts)
         return _summary(sampler, layouts, time.perf_counter() - t0, out, 0)
+    names = file_names([c.id for c in conditions])  # two ids sharing one file are refused, naming both
     todo, skipped = [], 0
     want = {"source": sampler.name, "seed": seed, "intersection_check": sampler.options.intersection_check,
             "checkpoint": sampler.checkpoint_path}  # fmt: skip
     for cond in conditions:
-        path = out / f"{safe_name(cond.id)}.jsonl"
+        path = within(out, f"{names[cond.id]}.jsonl")
         if path.exists():
             try:
                 old = read_layouts(path)
@@ -189,7 +190,7 @@ def sample_to_folder(sampler: LayoutEnhancerSampler, conditions: Sequence[Condit
     for s in range(0, len(todo), per_chunk):
         chunk = todo[s : s + per_chunk]
         for cond, lays in zip(chunk, sampler.sample(chunk, n, seed=seed), strict=True):
-            write_layouts(out / f"{safe_name(cond.id)}.jsonl", lays)
+            write_layouts(within(out, f"{names[cond.id]}.jsonl"), lays)
             made.extend(lays)
     return _summary(sampler, made, time.perf_counter() - t0, out, skipped)
 

@@ -26,7 +26,7 @@ from evalkit.config import register_section, unknown
 from evalkit.errors import EvalkitError, InputError
 from evalkit.executor import Executor, worker_state
 from evalkit.layout import Layout, parse_layout, read_layouts
-from evalkit.run import RunFolder, choose_study_sets, layout_id, safe_name
+from evalkit.run import RunFolder, choose_study_sets, file_names, layout_id, within
 
 FORMATS = ("mp4", "gif", "webp", "glb")
 MAX_FRAMES = 3600  # five minutes at 12 frames a second
@@ -331,15 +331,11 @@ def plan_layouts_file(path: str | os.PathLike, out_dir: str | os.PathLike) -> li
     """Every layout of a ``.jsonl`` file, each to ``out_dir/<safe id>``."""
     layouts = read_layouts(path)
     out_dir = Path(out_dir)
-    stems: dict[str, str] = {}
-    plan = []
-    for lay in layouts:
-        name = safe_name(lay.id)
-        if name in stems:
-            raise EvalkitError(f"{path}: ids {stems[name]!r} and {lay.id!r} give the same file name {name!r}")
-        stems[name] = lay.id
-        plan.append((lay, out_dir / name))
-    return plan
+    try:
+        names = file_names([lay.id for lay in layouts], "ids")
+    except EvalkitError as exc:
+        raise EvalkitError(f"{path}: {exc}") from None
+    return [(lay, within(out_dir, names[lay.id])) for lay in layouts]
 
 
 def read_sets_csv(path: Path) -> list[dict[str, Any]]:

@@ -51,6 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_render(args: argparse.Namespace) -> int:
     from evalkit.executor import Executor
+    from evalkit.io import remove_leftovers
     from evalkit.render import batch
     from evalkit.run import RunFolder
 
@@ -94,6 +95,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         plan = batch.plan_run(run, sets=args.sets)
     else:
         plan = batch.plan_layouts_file(target, out_dir)
+    remove_leftovers(out_dir)  # what a killed render left half-written
     executor = Executor(workers=args.workers, scheduler=args.scheduler)
     items = batch.items_for(plan, options, force=args.force, workers=executor.workers if not args.scheduler else 1)
     if executor.kind == "inline" and batch.needs_gl(options) and any(batch.pending(item) for item in items):
