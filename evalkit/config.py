@@ -131,13 +131,16 @@ class Section:
 
 def _range_text(minimum: float | None, maximum: float | None, above: float | None) -> str:
     """``within 1..1000``, ``within (0, 1]``, ``>= 1``, ``> 0`` or ``<= 5``."""
+    def g(x: float) -> str:
+        return str(x) if isinstance(x, int) else f"{x:g}"
+
     if maximum is not None and above is not None:
-        return f"within ({above:g}, {maximum:g}]"
+        return f"within ({g(above)}, {g(maximum)}]"
     if maximum is not None and minimum is not None:
-        return f"within {minimum:g}..{maximum:g}"
+        return f"within {g(minimum)}..{g(maximum)}"
     if above is not None:
-        return f"> {above:g}"
-    return f">= {minimum:g}" if minimum is not None else f"<= {maximum:g}"
+        return f"> {g(above)}"
+    return f">= {g(minimum)}" if minimum is not None else f"<= {g(maximum)}"
 
 
 def unknown(what: str, name: str, known: list[str]) -> str:
@@ -331,9 +334,10 @@ def load_config(path: str | Path, *, folder: str | Path | None = None) -> RunCon
 
     for name in raw:
         if name not in known:
-            line = _line_of(text, name, None) or _top_line(text, name)
-            raise InputError(path, line, None, unknown("section", f"[{name}]" if isinstance(raw[name], dict)
-                                                       else name, [f"[{k}]" for k in known]))  # fmt: skip
+            if not isinstance(raw[name], dict):
+                raise InputError(path, _top_line(text, name), name, "a key outside any [section]")
+            raise InputError(path, _line_of(text, name, None), None,
+                             unknown("section", f"[{name}]", [f"[{k}]" for k in known]))  # fmt: skip
     # every declared section but the run's own (checked below) is checked by its owner's declaration
     for name in raw:
         if name not in ("run", "data", "generate", "sources"):

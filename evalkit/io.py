@@ -70,7 +70,8 @@ def decode_text(data: bytes, path: str | os.PathLike, first_line: int = 1) -> st
         data = data[len(BOM) :]
     nul = data.find(b"\x00")
     if nul >= 0:
-        raise InputError(path, first_line + data.count(b"\n", 0, nul), None, "binary data (a NUL byte), not text")
+        raise InputError(path, first_line + data.count(b"\n", 0, nul), None,
+                         "not UTF-8 text (a NUL byte: binary data, or UTF-16)")
     try:
         return data.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -110,7 +111,13 @@ def parse_json(text: str, path: str | os.PathLike, line: int | None = None) -> o
     except RecursionError:
         raise InputError(path, line, None, "malformed JSON: nested too deeply") from None
     except ValueError as exc:  # a parse_constant refusal, or an integer of more digits than Python reads
-        raise InputError(path, line, None, f"malformed JSON: {exc}") from None
+        raise InputError(path, line, None, f"malformed JSON: {_short(exc)}") from None
+
+
+def _short(exc: ValueError) -> str:
+    """A parser's ValueError in a few words (Python's own message on long integers runs on)."""
+    text = str(exc)
+    return "an integer of more digits than can be read (over 4300)" if "integer string conversion" in text else text
 
 
 def read_json(path: str | os.PathLike) -> object:

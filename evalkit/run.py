@@ -166,7 +166,9 @@ def load_toml(path: str | Path) -> dict[str, Any]:
     except RecursionError:
         raise EvalkitError(f"{path}: nested too deeply") from None
     except ValueError as exc:  # e.g. an integer of more digits than Python reads
-        raise EvalkitError(f"{path}: {exc}") from None
+        from evalkit.io import _short
+
+        raise EvalkitError(f"{path}: {_short(exc)}") from None
 
 
 def choose_study_sets(kept_set_ids: list[str], n: int, seed: int) -> list[str]:

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from evalkit.config import Key, register_section
-from evalkit.errors import EvalkitError
+from evalkit.errors import EvalkitError, InputError
 from evalkit.io import atomic_write, remove_leftovers
 from evalkit.run import GROUND_TRUTH, RunFolder, file_names, set_id
 
@@ -76,8 +76,8 @@ def read_manifest(run: RunFolder) -> dict[str, Any]:
 
     try:
         manifest = read_json(path)
-    except EvalkitError as exc:
-        raise bad(str(exc).removeprefix(f"{path}: ").removeprefix(f"{path}:")) from None
+    except InputError as exc:
+        raise EvalkitError(f"{exc}; remove it to start the run afresh") from None
     if not isinstance(manifest, dict):
         raise bad(f"must hold a JSON object, got {type(manifest).__name__}")
     for stage, entry in manifest.items():

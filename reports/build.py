@@ -62,12 +62,12 @@ def _study_sets(run: RunFolder, sets: pd.DataFrame | None, cfg: dict) -> list[st
 def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     """Write ``RUN/report/index.html`` with its figures and tables; returns the page's path."""
     run = RunFolder(run_dir)
+    manifest = read_manifest(run)  # checked before anything is written
     out = run.report_dir
     (out / "figures").mkdir(parents=True, exist_ok=True)
     (out / "tables").mkdir(parents=True, exist_ok=True)
     remove_leftovers(out)  # what a killed report left half-written
     cfg = run.config() if run.config_path.exists() else {}
-    manifest = read_manifest(run)
 
     scores = tables.read_scores(run)
     sets = pd.read_csv(run.sets_csv, keep_default_na=False) if run.sets_csv.exists() else None
