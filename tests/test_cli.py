@@ -51,7 +51,7 @@ BAD_LINES = {
     "malformed": ('{"schema": "evalkit.layout/1", "id": "x",', ":2: malformed JSON"),
     "category": ('{"category": "hammock"}', ":2: objects[0].category: unknown category"),
     "nan": ('{"w": NaN}', ":2: malformed JSON"),
-    "negative": ('{"d": -1}', ":2: objects[0].d: must be >= 0"),
+    "negative": ('{"d": -1}', ":2: objects[0].d: must be within (0, 100] m"),
     "plan": ('{"plan": [[0, 0], [1, 1]]}', ":2: floor_plan.vertices: needs at least 3 vertices"),
     "self": ('{"plan": [[0, 0], [2, 2], [2, 0], [0, 2]]}', ":2: floor_plan.vertices: is self-intersecting"),
 }
@@ -98,7 +98,7 @@ def test_the_installed_command_exits_2_with_one_line(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "evalkit", "score", str(src), "--out", str(tmp_path / "s.csv")],
                           capture_output=True, text=True)
     assert proc.returncode == 2
-    assert proc.stderr.strip() == f"evalkit: error: {src}:2: objects[0].d: must be >= 0, got -1"
+    assert proc.stderr.strip() == f"evalkit: error: {src}:2: objects[0].d: must be within (0, 100] m, got -1"
     assert not (tmp_path / "s.csv").exists()
 
 
