@@ -46,7 +46,7 @@ def test_bad_run_and_source_names_are_refused_and_nothing_is_written_or_deleted(
     assert snapshot(tmp_path) == before
 
 
-@pytest.mark.parametrize("name", BAD_NAMES)
+@pytest.mark.parametrize("name", [*BAD_NAMES, "m<img src=x>", "-rf", ""])
 def test_every_path_from_a_name_is_checked_in_one_helper(tmp_path, name):
     run = RunFolder(tmp_path / "run")
     for build in (lambda: run.source_dir(name), lambda: run.layouts_path(name, "fp"),
@@ -55,7 +55,7 @@ def test_every_path_from_a_name_is_checked_in_one_helper(tmp_path, name):
             build()
     # ids are made safe, never refused: their file names follow the same rule and stay inside
     assert run.layouts_path("ok", name).parent == run.layouts_dir / "ok"
-    assert safe_name(name)[0].isalnum()
+    assert safe_name(name)[0].isalnum() and "/" not in safe_name(name)
 
 
 def test_a_symbolic_link_out_of_the_folder_is_refused(tmp_path):

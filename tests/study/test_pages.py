@@ -20,8 +20,9 @@ from study.design import read_manifest
 from study.pages import BATCH_COLUMNS, HTMLQUESTION_NS, Media, encode_trials, html_question, script_json
 from study.trial import COMPARISON, SCALE
 
-EVIL_FP = "x</script><script>window.__pwned=1</script>\"'&amp;"
-EVIL_METHOD = "m<img src=x onerror=\"window.__pwned=2\">'"
+# Source (method) names follow evalkit.run.NAME, so markup can reach the pages only through ids.
+EVIL_FP = "x</script><script>window.__pwned=1</script><img src=x onerror=\"window.__pwned=2\">\"'&amp;"
+EVIL_METHOD = "m.evil_method-1"
 MEDIA_STUDY = {"media_base_url": "https://media.example.org/run-1/renders"}
 
 
@@ -63,7 +64,7 @@ def test_trials_are_declared_and_media_urls_quoted(evil_run):
     urls = [t["a_video"] for t in trials] + [t["b_video"] for t in trials]
     assert all(u.startswith("https://media.example.org/run-1/renders/") and u.endswith(".mp4") for u in urls)
     assert all(re.fullmatch(r"[A-Za-z0-9:/._%~-]+", u) for u in urls)  # quoted: no quotes or brackets left
-    evil = [u for u in urls if "/m%3Cimg" in u]
+    evil = [u for u in urls if "window.__pwned" in u]  # the markup id, made a safe file name
     assert evil, urls
 
 
