@@ -21,11 +21,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from evalkit.errors import EvalkitError
-from evalkit.io import atomic_write
-from evalkit.run import GROUND_TRUTH, RunFolder, set_id
+from evalkit.config import Key, register_section
+from evalkit.errors import EvalkitError, InputError
+from evalkit.io import atomic_write, remove_leftovers
+from evalkit.run import GROUND_TRUTH, RunFolder, file_names, set_id
 
 VOLATILE_META = ("time_s",)  # wall-clock facts go to the run log, so layout files are reproducible
+
+# [filter] threshold: the overlap share of the smaller footprint that discards a set (unset: the
+# rule's own, evalkit.collisions.THRESHOLD)
+register_section("filter", {"threshold": Key(float, None, above=0.0, maximum=1.0, unit="(a share)")})
 
 
 def _hash_bytes(*chunks: bytes) -> str:
@@ -57,12 +62,38 @@ def versions() -> dict[str, str]:
 
 
 def read_manifest(run: RunFolder) -> dict[str, Any]:
-    if not run.manifest_path.exists():
+    """The run's ``manifest.json`` (empty when there is none yet), with the shape the stages read
+    checked; anything else is one line saying to remove it and start the run afresh."""
+    from evalkit.config import MAX_VARIATIONS
+    from evalkit.io import read_json
+
+    path = run.manifest_path
+    if not path.exists():
         return {}
+
+    def bad(message: str) -> EvalkitError:
+        return EvalkitError(f"{path}: {message}; remove it to start the run afresh")
+
     try:
-        return json.loads(run.manifest_path.read_text())
-    except ValueError as exc:
-        raise EvalkitError(f"{run.manifest_path}: not valid JSON ({exc}); remove it to start the run afresh") from None
+        manifest = read_json(path)
+    except InputError as exc:
+        raise EvalkitError(f"{exc}; remove it to start the run afresh") from None
+    if not isinstance(manifest, dict):
+        raise bad(f"must hold a JSON object, got {type(manifest).__name__}")
+    for stage, entry in manifest.items():
+        if stage in ("generate", "filter", "score", "data", "versions") and not isinstance(entry, dict):
+            raise bad(f"{stage}: must be an object, got {json.dumps(entry)[:40]}")
+    gen = manifest.get("generate", {})
+    checks = {"sources": lambda v: isinstance(v, dict) and all(isinstance(h, str) for h in v.values()),
+              "variations": lambda v: type(v) is int and 1 <= v <= MAX_VARIATIONS,
+              "complete": lambda v: isinstance(v, bool),
+              "not_in_sets": lambda v: isinstance(v, list) and all(isinstance(n, str) for n in v)}  # fmt: skip
+    for key, ok in checks.items():
+        if key in gen and not ok(gen[key]):
+            raise bad(f"generate.{key}: unexpected value {json.dumps(gen[key])[:40]}")
+    if gen.get("complete") and "variations" not in gen:
+        raise bad("generate.variations: missing")
+    return manifest
 
 
 def write_manifest(run: RunFolder, manifest: dict[str, Any]) -> None:
@@ -180,9 +211,14 @@ def _generate(cfg, executor, progress: bool) -> RunFolder:
     ids = [c.id for c in conditions]
     if len(set(ids)) != len(ids):
         raise EvalkitError(f"{cfg.path}: [data] has duplicate floor plan ids")
-
+    file_names(ids)  # two ids that would share one file are refused, naming both
     run = RunFolder(cfg.folder)
+    for src, _, _ in specs:
+        run.source_dir(src.name)  # every folder this stage writes or deletes lies inside the run
+
     run.root.mkdir(parents=True, exist_ok=True)
+    remove_leftovers(run.layouts_dir)  # what a killed run left half-written
+    remove_leftovers(run.root, recursive=False, names=("manifest.json", "config.toml"))
     manifest = read_manifest(run)
     data_hash = _hash_bytes(*(lay.dumps().encode() for lay in layouts))
     src_hashes = manifest.get("generate", {}).get("sources", {})
@@ -193,7 +229,7 @@ def _generate(cfg, executor, progress: bool) -> RunFolder:
         new_hashes[src.name] = _hash_bytes(key.encode())
         if src_hashes.get(src.name) not in (None, new_hashes[src.name]):
             # this source's settings changed: its old layouts are stale
-            shutil.rmtree(run.layouts_dir / src.name, ignore_errors=True)
+            shutil.rmtree(run.source_dir(src.name), ignore_errors=True)
     if run.config_path.exists() is False or run.config_path.read_bytes() != Path(cfg.path).read_bytes():
         with atomic_write(run.config_path, "wb") as fh:
             fh.write(Path(cfg.path).read_bytes())
@@ -264,9 +300,13 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
     if not manifest.get("generate", {}).get("complete"):
         raise EvalkitError(f"{run.root}: the generate stage has not finished; run `evalkit generate CONFIG` first")
     if threshold is None:
-        cfg_filter = run.config().get("filter", {}) if run.config_path.exists() else {}
-        threshold = float(cfg_filter.get("threshold", collisions.THRESHOLD))
+        from evalkit.config import read_section
+
+        threshold = read_section(run.config_path, "filter")["threshold"]
+    if threshold is None:
+        threshold = collisions.THRESHOLD
     data = _read_run_layouts(run)
+    remove_leftovers(run.root, recursive=False, names=("sets.csv",))
     sources = list(data)
     if GROUND_TRUTH not in data:
         raise EvalkitError(f"{run.root}: no ground-truth layouts")
@@ -352,6 +392,7 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
     files = sorted(str(p) for p in run.layouts_dir.rglob("*.jsonl"))
     if not files:
         raise EvalkitError(f"{run.layouts_dir}: no layouts; run `evalkit generate CONFIG` first")
+    remove_leftovers(run.root, recursive=False, names=("scores.csv",))
     chunks = [files[i : i + 16] for i in range(0, len(files), 16)]
     rows: list[dict] = []
     with Executor(workers, scheduler) as ex:
@@ -374,7 +415,7 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from evalkit.arguments import positive_int
+    from evalkit.arguments import positive_int, share
 
     g = sub.add_parser("generate", help="every source's layouts for the split's floor plans")
     g.add_argument("config", type=Path, help="run configuration (TOML)")
@@ -385,7 +426,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     f = sub.add_parser("filter", help="form comparison sets and drop those with intersections")
     f.add_argument("run", type=Path)
-    f.add_argument("--threshold", type=float, help="overlap share of the smaller footprint (default 0.2)")
+    f.add_argument("--threshold", type=share, help="overlap share of the smaller footprint (default 0.2)")
     f.set_defaults(func=_cmd_filter)
 
 
