@@ -136,10 +136,18 @@ def replacements(tokens: torch.Tensor, n_rows: torch.Tensor) -> tuple[torch.Tens
     return lay, row, slot, tk.ROW * row + slot
 
 
+def replaced_counts(n_rows: torch.Tensor) -> torch.Tensor:
+    """Number of replaced tokens per sample (B,): five attribute tokens per object row."""
+    return (tk.ROW - 1) * (n_rows - 1).clamp_min(0)
+
+
 def ergonomic_term(logits: torch.Tensor, tokens: torch.Tensor, n_rows: torch.Tensor, gt: LayoutBatch,
                    bounds: tk.Bounds, sigma: float = 1.0,
                    cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT) -> torch.Tensor:  # fmt: skip
-    """Per-sample ergonomic loss ``L_E`` (B,): the mean ``ergo`` of the sample's modified layouts.
+    """Per-sample ergonomic loss ``L_E`` (B,): the **sum** of ``ergo`` over the sample's modified
+    layouts, one per replaced attribute token, as the reference implementation's training step
+    takes it (shared/FORMATS.md §1). Divide by :func:`replaced_counts` for the per-token mean that
+    training histories report.
 
     logits : (B, T, vocab) next-token logits (position t predicts token t + 1) — tokens : (B, T)
     gt : the ground truth as a batch whose object i is row i + 1 of the sequence, in the
@@ -154,6 +162,4 @@ def ergonomic_term(logits: torch.Tensor, tokens: torch.Tensor, n_rows: torch.Ten
     lo, span = lo.to(bins.device), span.to(bins.device)
     value = lo[slot - 1] + bins / (tk.VALUE_BINS - 1) * span[slot - 1]
     res = replaced_scores(gt, lay, row - 1, SLOT_COLUMN.to(lay.device)[slot], value, cfg)
-    total = torch.zeros(tokens.shape[0], dtype=res.ergo.dtype, device=res.ergo.device).index_add(0, lay, res.ergo)
-    count = torch.bincount(lay, minlength=tokens.shape[0]).clamp_min(1).to(total.dtype)
-    return total / count
+    return torch.zeros(tokens.shape[0], dtype=res.ergo.dtype, device=res.ergo.device).index_add(0, lay, res.ergo)

@@ -1,7 +1,8 @@
 """Training LayoutEnhancer: teacher-forced cross-entropy plus the ergonomic loss, in four variants.
 
 Per sample, ``CE`` is the mean token cross-entropy, ``L_E`` the ergonomic term of
-:mod:`evalkit.generator.ergoloss` and ``E`` the ground truth's ``ergo_raw``; the variants are
+:mod:`evalkit.generator.ergoloss` (summed over the sample's replaced tokens, as the reference's
+training step does; histories report it per token) and ``E`` the ground truth's ``ergo_raw``; the variants are
 baseline ``mean(CE)``, weight-only ``mean(CE (1 - E))``, loss-only ``mean(CE) + mean(L_E)`` and full
 ``mean(CE (1 - E)) + mean(L_E E)``. AdamW, linear warm-up then linear decay, gradient clipping; the
 checkpoint of the best validation cross-entropy is kept, and a state file after every epoch lets a
@@ -80,6 +81,7 @@ class TrainConfig:
     def fingerprint(self) -> str:
         d = self.to_json()
         d.pop("out")
+        d["ergo_reduction"] = "sum"  # L_E summed over replaced tokens: a run begun with the old mean never resumes
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -332,12 +334,19 @@ def uses_ergo(variant: str) -> bool:
 
 def batch_loss(model: LayoutTransformer, batch: Batch, variant: str, bounds: tk.Bounds, sigma: float = 1.0,
                with_ergo: bool | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:  # fmt: skip
-    """Loss, per-sample CE and per-sample L_E (None when not computed) of one batch."""
+    """Loss, per-sample CE and per-sample L_E per replaced token (None when not computed) of one batch.
+
+    The loss takes L_E summed over a sample's replaced tokens, as the reference does; the returned
+    L_E is that sum over the number of tokens, the scale training histories and plots report.
+    """
     logits = model(batch.tokens, room_masks=batch.masks)
     ce = sample_ce(logits, batch.tokens, batch.n_rows)
     need = uses_ergo(variant) if with_ergo is None else with_ergo or uses_ergo(variant)
-    le = ergoloss.ergonomic_term(logits, batch.tokens, batch.n_rows, batch.gt, bounds, sigma) if need else None
-    return combine(variant, ce, le, batch.weights), ce, le
+    if not need:
+        return combine(variant, ce, None, batch.weights), ce, None
+    le_sum = ergoloss.ergonomic_term(logits, batch.tokens, batch.n_rows, batch.gt, bounds, sigma)
+    le_mean = le_sum / ergoloss.replaced_counts(batch.n_rows).clamp_min(1).to(le_sum.dtype)
+    return combine(variant, ce, le_sum, batch.weights), ce, le_mean
 
 
 # ----------------------------------------------------------------------------------------------
