@@ -133,7 +133,9 @@ def cmd_score(args: argparse.Namespace) -> int:
     df = scoring.score_table(layouts, batch_size=args.batch_size)
     dt = time.perf_counter() - t0
     scoring.write_scores(df, args.out)
-    print(scoring.format_summary(scoring.summary(df), f"{args.layouts}: {len(df)} layouts"))
+    gave_up = [bool(lay.meta.get("gave_up", False)) for lay in layouts]
+    title = f"{args.layouts}: {len(df)} layouts" + (f", {sum(gave_up)} gave up" if any(gave_up) else "")
+    print(scoring.format_summary(scoring.summary(df, gave_up=gave_up if any(gave_up) else None), title))
     print(f"scored in {dt:.2f} s; wrote {args.out}")
     return 0
 

@@ -45,22 +45,32 @@ def write_scores(df: pd.DataFrame, path) -> None:
         df.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
 
 
-def summary(df: pd.DataFrame, min_inside: float = collisions.MIN_INSIDE) -> pd.DataFrame:
-    """Mean with an 80 % confidence interval of the mean, and how often each measure applies."""
+def summary(df: pd.DataFrame, min_inside: float = collisions.MIN_INSIDE, gave_up=None) -> pd.DataFrame:
+    """Mean with an 80 % confidence interval of the mean, and how often each measure applies.
+
+    ``gave_up`` (one flag per row): layouts whose decoding gave up; they are left out of every
+    ergonomic mean and counted in a row of their own.
+    """
     out = []
     z = 1.2815515655446004  # two-sided 80 % normal quantile
+    gave = pd.Series(False, index=df.index) if gave_up is None else pd.Series(list(gave_up), index=df.index, dtype=bool)
+    complete = df[~gave]
     for col in ("ergo", "ergo_raw", "E_access", "E_book", "E_tv", "E_computer", "E_work"):
-        vals = df[col].dropna()
+        vals = complete[col].dropna()
         n = len(vals)
         mean = float(vals.mean()) if n else math.nan
         half = z * float(vals.std(ddof=1)) / math.sqrt(n) if n > 1 else math.nan
         out.append({"measure": col, "n": n, "mean": mean, "ci80_low": mean - half,
-                    "ci80_high": mean + half, "share": n / max(len(df), 1)})  # fmt: skip
+                    "ci80_high": mean + half, "share": n / max(len(complete), 1)})  # fmt: skip
     coll = (df["collisions"] > 0).astype(float)
     outside = (df["min_inside"] < min_inside).astype(float)
     for name, vals in (("with collisions", coll), (f"object < {min_inside:.0%} inside", outside)):
         share = float(vals.mean()) if len(vals) else math.nan
         out.append({"measure": name, "n": int(vals.sum()), "mean": share, "ci80_low": math.nan,
+                    "ci80_high": math.nan, "share": share})  # fmt: skip
+    if gave_up is not None:
+        share = float(gave.mean()) if len(gave) else math.nan
+        out.append({"measure": "gave up (not averaged)", "n": int(gave.sum()), "mean": share, "ci80_low": math.nan,
                     "ci80_high": math.nan, "share": share})  # fmt: skip
     return pd.DataFrame(out)
 

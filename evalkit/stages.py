@@ -337,11 +337,13 @@ def _score_files(paths: Sequence[str]) -> list[dict]:
     df.insert(1, "source", [str(lay.meta.get("source", "")) for lay in layouts])
     df.insert(2, "floor_plan_id", [str(lay.meta.get("floor_plan_id", "")) for lay in layouts])
     df.insert(3, "variation", [int(lay.meta.get("variation", 0)) for lay in layouts])
+    df["gave_up"] = [int(bool(lay.meta.get("gave_up", False))) for lay in layouts]  # never in an ergonomic mean
     return df.to_dict("records")
 
 
 def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = None, progress: bool = True):
-    """``scores.csv`` for every layout of the run (the score columns plus source, floor plan, variation)."""
+    """``scores.csv`` for every layout of the run (the score columns plus source, floor plan, variation,
+    and ``gave_up``: 1 for a layout whose decoding gave up, left out of the printed means)."""
     import pandas as pd
 
     from evalkit import scoring
@@ -357,7 +359,7 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
     with Executor(workers, scheduler) as ex:
         for _, part in ex.imap(_score_files, chunks, desc="score", progress=progress):
             rows.extend(part)
-    cols = ["id", "source", "floor_plan_id", "variation", *scoring.COLUMNS[1:]]
+    cols = ["id", "source", "floor_plan_id", "variation", *scoring.COLUMNS[1:], "gave_up"]
     df = pd.DataFrame(rows, columns=cols).sort_values(["source", "floor_plan_id", "variation"], kind="stable")
     scoring.write_scores(df, run.scores_csv)
     manifest = read_manifest(run)
@@ -365,7 +367,8 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
     write_manifest(run, manifest)
     if progress:
         for source, part in df.groupby("source", sort=False):
-            print(scoring.format_summary(scoring.summary(part), f"{source}: {len(part)} layouts"))
+            title = f"{source}: {len(part)} layouts, {int(part['gave_up'].sum())} gave up"
+            print(scoring.format_summary(scoring.summary(part, gave_up=part["gave_up"].astype(bool)), title))
         print(f"wrote {run.scores_csv}")
     return df
 

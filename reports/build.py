@@ -58,6 +58,49 @@ def _study_sets(run: RunFolder, sets: pd.DataFrame | None, cfg: dict) -> list[st
     return choose_study_sets(kept, int(study.get("sets", 50)), int(study.get("seed", 0)))
 
 
+def _training_histories(run: RunFolder, cfg: dict) -> tuple[dict[str, list[dict[str, float]]], list[str]]:
+    """The training history of each checkpoint the run's LayoutEnhancer sources use (once per
+    checkpoint), by checkpoint name, and the files they came from; empty where none has one."""
+    from evalkit.errors import EvalkitError
+    from evalkit.generator import checkpoint
+    from evalkit.generator.train import read_history
+
+    found: dict[str, list[dict[str, float]]] = {}
+    files: list[str] = []
+    for src in cfg.get("sources", {}).values():
+        name = src.get("checkpoint")
+        if src.get("sampler") != "layoutenhancer" or not isinstance(name, str) or name in found:
+            continue
+        cand = Path(name)
+        if not cand.is_absolute() and not cand.exists() and (run.config_path.parent / cand).exists():
+            cand = run.config_path.parent / cand
+        try:
+            path = checkpoint.history_path(cand)
+        except EvalkitError:
+            continue
+        if path is not None:
+            found[name] = read_history(path)
+            files.append(str(path))
+    return found, files
+
+
+def _ergo_cards(headline: dict[str, Any]) -> list[dict[str, str]]:
+    """One card per source: the mean ergonomic loss of the study's scenes (or, without sets, of every
+    complete layout), with its scene count and how many of all its layouts gave up."""
+    sets = "mean_ergo_study_sets" in headline
+    means = headline["mean_ergo_study_sets" if sets else "mean_ergo_all_complete_layouts"]
+    vs = headline.get("ergo_vs_ground_truth_study_sets", {})
+    cards = []
+    for s, v in means.items():
+        parts = [f"{vs[s]:+.1%} vs ground truth"] if s != GROUND_TRUTH and s in vs else []
+        if sets:
+            parts.append(f"{headline['scenes_study_sets'][s]} scenes")
+        parts.append(f"{headline['gave_up_all_layouts'][s]} of {headline['layouts_all'][s]} layouts gave up")
+        label = f"mean ergo, study sets: {s}" if sets else f"mean ergo, complete layouts: {s}"
+        cards.append({"label": label, "value": f"{v:.3f}", "note": " · ".join(parts)})
+    return cards
+
+
 def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     """Write ``RUN/report/index.html`` with its figures and tables; returns the page's path."""
     run = RunFolder(run_dir)
@@ -67,41 +110,75 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     cfg = run.config() if run.config_path.exists() else {}
     manifest = json.loads(run.manifest_path.read_text()) if run.manifest_path.exists() else {}
 
-    scores = tables.read_scores(run)
+    scores = tables.with_gave_up(tables.read_scores(run), run)
     sets = pd.read_csv(run.sets_csv, keep_default_na=False) if run.sets_csv.exists() else None
     order = tables._order(scores["source"])
     scores_src = tables.rel(run, run.scores_csv)
+    lay_src = tables.rel(run, run.layouts_dir) + "/"
+    sets_src = tables.rel(run, run.sets_csv)
     sections: list[dict] = []
 
-    # ergonomics
-    ergo = tables.ergo_by_source(scores)
-    acts = tables.activities_by_source(scores)
-    _write_table(ergo, out / "tables" / "ergo_by_source.csv")
+    # ergonomics: the study's scenes (kept sets) first, as the paper does, then every complete layout
+    ergo_all = tables.ergo_by_source(scores)
+    acts = tables.activities_by_source(scores[~scores["gave_up"]])
+    _write_table(ergo_all, out / "tables" / "ergo_all_layouts.csv")
     _write_table(acts, out / "tables" / "activities_by_source.csv")
-    f1 = figures.ergo_chart(ergo, out / "figures")
+    both = f"{scores_src}, {sets_src} and the layouts' gave_up flags"
+    all_src = f"{scores_src} and the layouts' gave_up flags"
+    if sets is not None:
+        ergo_sets = tables.ergo_study_sets(scores, sets)
+        _write_table(ergo_sets, out / "tables" / "ergo_study_sets.csv")
+        f1 = {**figures.ergo_chart(ergo_sets, out / "figures", "ergo_study_sets", "the scenes of the kept sets"),
+              "alt": "mean ergonomic loss per source over the study's sets", "table": "ergo_study_sets.csv",
+              "source": both, "caption": "Mean ergonomic loss per source over the scenes of the kept comparison "
+                                         "sets, one layout per source per set (80 % CI)."}  # fmt: skip
+        first_tab = [{"file": "ergo_study_sets.csv", "source": both, "html": _html_table(ergo_sets),
+                      "note": "the study's scenes: kept sets, one layout per source per set"}]  # fmt: skip
+    else:
+        ergo_sets = None
+        f1 = {**figures.ergo_chart(ergo_all, out / "figures", "ergo_all_layouts", "every complete layout"),
+              "alt": "mean ergonomic loss per source", "table": "ergo_all_layouts.csv", "source": all_src,
+              "caption": "Mean ergonomic loss of every complete layout per source (80 % CI); no sets yet."}
+        first_tab = []
     f2 = figures.activity_chart(acts, out / "figures")
-    f3 = figures.distribution_chart(scores, order, out / "figures")
+    f3 = figures.distribution_chart(scores[~scores["gave_up"]], order, out / "figures")
     sections.append({"id": "ergonomics", "title": "Ergonomic loss", "text":
-                     "Mean ergonomic loss of every layout per source, with the 80 % confidence interval of the mean; "
-                     "lower is better. The breakdown shows each term where it is possible.",
+                     "Mean ergonomic loss per source with the 80 % confidence interval of the mean; lower is "
+                     "better. The headline and the first figure take the study's scenes, the sets kept after "
+                     "filtering, one layout per source per set, as the paper does; the second table takes every "
+                     "complete layout a source generated. A layout whose decoding gave up (it keeps the objects "
+                     "placed so far, often a near-empty room) never enters a mean: it is counted in the gave_up "
+                     "column. The breakdown shows each term where it is possible, over complete layouts.",
                      "figures": [
-                         {**f1, "alt": "mean ergonomic loss per source", "table": "ergo_by_source.csv",
-                          "source": scores_src, "caption": "Mean ergonomic loss per source (80 % CI)."},
+                         f1,
                          {**f2, "alt": "ergonomic terms per source", "table": "activities_by_source.csv",
-                          "source": scores_src, "caption": "Accessibility and the four activities."},
-                         {**f3, "alt": "distribution of the ergonomic loss", "table": "ergo_by_source.csv",
-                          "source": scores_src, "caption": "Distribution of the loss per layout."}],
-                     "tables": [{"file": "ergo_by_source.csv", "source": scores_src, "html": _html_table(ergo)},
-                                {"file": "activities_by_source.csv", "source": scores_src,
-                                 "html": _html_table(acts)}]})  # fmt: skip
+                          "source": all_src, "caption": "Accessibility and the four activities (complete layouts)."},
+                         {**f3, "alt": "distribution of the ergonomic loss", "table": "ergo_all_layouts.csv",
+                          "source": all_src, "caption": "Distribution of the loss per complete layout."}],
+                     "tables": first_tab + [
+                         {"file": "ergo_all_layouts.csv", "source": all_src, "html": _html_table(ergo_all),
+                          "note": "every generated layout; the means over the complete ones"},
+                         {"file": "activities_by_source.csv", "source": all_src,
+                          "html": _html_table(acts)}]})  # fmt: skip
 
     # study
     study = tables.read_study(run)
     simulated = bool(study and study["summary"].get("simulated"))
-    headline: dict[str, Any] = {"mean_ergo": dict(zip(ergo["source"], ergo["mean_ergo"], strict=True))}
-    if "vs_ground_truth" in ergo:
-        headline["ergo_vs_ground_truth"] = dict(zip(ergo["source"], ergo["vs_ground_truth"], strict=True))
-    sources_used = [scores_src]
+    headline: dict[str, Any] = {}
+    if ergo_sets is not None:
+        headline["mean_ergo_study_sets"] = dict(zip(ergo_sets["source"], ergo_sets["mean_ergo"], strict=True))
+        headline["ergo_ci80_study_sets"] = {r.source: [r.ci80_low, r.ci80_high] for r in ergo_sets.itertuples()}
+        headline["scenes_study_sets"] = dict(zip(ergo_sets["source"], ergo_sets["n"], strict=True))
+        headline["gave_up_study_sets"] = dict(zip(ergo_sets["source"], ergo_sets["gave_up"], strict=True))
+        if "vs_ground_truth" in ergo_sets:
+            headline["ergo_vs_ground_truth_study_sets"] = dict(
+                zip(ergo_sets["source"], ergo_sets["vs_ground_truth"], strict=True)
+            )
+    headline["mean_ergo_all_complete_layouts"] = dict(zip(ergo_all["source"], ergo_all["mean_ergo"], strict=True))
+    headline["layouts_all"] = dict(zip(ergo_all["source"], ergo_all["layouts"], strict=True))
+    headline["gave_up_all_layouts"] = dict(zip(ergo_all["source"], ergo_all["gave_up"], strict=True))
+    headline["gave_up_share_all_layouts"] = dict(zip(ergo_all["source"], ergo_all["gave_up_share"], strict=True))
+    sources_used = [scores_src, lay_src]
     if study is not None:
         realism = study["realism"]
         res_src = tables.rel(run, run.results_dir / "realism.csv")
@@ -111,6 +188,17 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
                  "caption": "Realism of each method against the ground truth, in [-1, 1] (95 % bootstrap CI)."}]
         tabs = [{"file": "realism.csv", "source": res_src, "html": _html_table(realism),
                  "note": "SIMULATED answers" if simulated else ""}]  # fmt: skip
+        if ergo_sets is not None:
+            paper = {**figures.paper_figure(ergo_sets, realism, simulated, out / "figures"),
+                     "alt": "the paper's figure: ergonomic loss and realism per method", "table": "ergo_study_sets.csv",
+                     "source": f"{both}; {res_src}",
+                     "caption": "The paper's figure: mean ergonomic loss of the study's scenes with 80 % intervals "
+                                "(left; table ergo_study_sets.csv) and realism against the ground truth with 95 % "
+                                "intervals (right; table realism.csv), the same methods in the same order."
+                                + (" The realism half is SIMULATED." if simulated else "")}  # fmt: skip
+            sections.insert(0, {"id": "paper-figure", "title": "The paper's figure"
+                                + (" — realism SIMULATED" if simulated else ""), "text": "", "figures": [paper],
+                                "tables": []})  # fmt: skip
         if "funnel" in study:
             fun_src = tables.rel(run, run.results_dir / "funnel.csv")
             _write_table(study["funnel"], out / "tables" / "study_funnel.csv")
@@ -129,6 +217,22 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
         headline["simulated"] = simulated
         sources_used.append(res_src)
 
+    # training: the per-epoch histories `evalkit train` wrote beside the run's checkpoints
+    histories, hist_files = _training_histories(run, cfg)
+    if histories:
+        rows = [{"model": name, **h} for name, hist in histories.items() for h in hist]
+        _write_table(pd.DataFrame(rows), out / "tables" / "training_histories.csv")
+        hist_src = ", ".join(hist_files)
+        sections.append({"id": "training", "title": "Training", "text":
+                         "Cross-entropy and ergonomic loss L_E (per replaced token) on the training and the "
+                         "validation set per epoch, for each checkpoint of the run's generator, from the history "
+                         "its training wrote. Variants that do not train with L_E (baseline, weight-only) measure it "
+                         "on the validation set only.",
+                         "figures": [{**figures.training_chart(histories, out / "figures"),
+                                      "alt": "training curves per variant", "table": "training_histories.csv",
+                                      "source": hist_src, "caption": "Training curves per variant."}],
+                         "tables": []})  # fmt: skip
+
     # geometry and sets
     checks = {s: tables.sampling_check(run, s) for s in order}
     geo = tables.geometry_by_source(scores, sets, checks=checks)
@@ -139,7 +243,7 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
         kept = int(sets["kept"].sum())
         text += f" Sets kept after filtering: {kept} of {len(sets)} ({kept / max(len(sets), 1):.1%})."
         headline["sets_kept"], headline["sets"] = kept, len(sets)
-        sources_used.append(tables.rel(run, run.sets_csv))
+        sources_used.append(sets_src)
     unchecked = [s for s, c in checks.items() if c == "off"]
     if unchecked:
         text += (" Sampled without the intersection check: " + ", ".join(unchecked)
@@ -155,7 +259,6 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     freq, cat_stats = tables.categories_by_source(run, order)
     _write_table(freq, out / "tables" / "category_frequencies.csv")
     _write_table(cat_stats, out / "tables" / "category_stats.csv")
-    lay_src = tables.rel(run, run.layouts_dir) + "/"
     sections.append({"id": "categories", "title": "Categories and object counts",
                      "text": "Category frequencies of the furniture per source and the KL divergence of each "
                              "source's category distribution from the ground truth's, KL(ground truth || source).",
@@ -187,10 +290,7 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
 
     with atomic_write(out / "headline.json") as fh:
         json.dump({"sources": sources_used, **headline}, fh, indent=2, sort_keys=True, default=float)
-    cards = [{"label": f"mean ergo: {s}", "value": f"{v:.3f}",
-              "note": (f"{headline['ergo_vs_ground_truth'][s]:+.1%} vs ground truth"
-                       if s != GROUND_TRUTH and "ergo_vs_ground_truth" in headline else "")}
-             for s, v in headline["mean_ergo"].items()]  # fmt: skip
+    cards = _ergo_cards(headline)
     for m, v in headline.get("realism", {}).items():
         cards.append({"label": f"realism: {m}", "value": f"{v:+.3f}", "note": "SIMULATED" if simulated else ""})
     env = jinja2.Environment(loader=jinja2.PackageLoader("reports", "templates"), autoescape=True)

@@ -29,9 +29,7 @@ def _save(fig, out_dir: Path, name: str) -> dict[str, str]:
     return paths
 
 
-def ergo_chart(table: pd.DataFrame, out_dir: Path) -> dict[str, str]:
-    """Mean ergonomic loss per source with its 80 % confidence interval (lower is better)."""
-    fig, ax = plt.subplots(figsize=(6.4, 0.45 * len(table) + 1.4))
+def _ergo_bars(ax, table: pd.DataFrame) -> None:
     y = np.arange(len(table))[::-1]
     colors = [GT_COLOR if s == GROUND_TRUTH else OTHER_COLOR for s in table["source"]]
     err = np.vstack([table["mean_ergo"] - table["ci80_low"], table["ci80_high"] - table["mean_ergo"]])
@@ -41,9 +39,62 @@ def ergo_chart(table: pd.DataFrame, out_dir: Path) -> dict[str, str]:
     if len(gt):
         ax.axvline(float(gt.iloc[0]), color=GT_COLOR, ls="--", lw=1)
     ax.set_yticks(y, table["source"])
-    ax.set_xlabel("mean ergonomic loss (80 % CI of the mean; lower is better)")
     ax.grid(axis="x", alpha=0.3)
-    return _save(fig, out_dir, "ergo_by_source")
+
+
+def ergo_chart(table: pd.DataFrame, out_dir: Path, name: str = "ergo_by_source", what: str = "") -> dict[str, str]:
+    """Mean ergonomic loss per source with its 80 % confidence interval (lower is better)."""
+    fig, ax = plt.subplots(figsize=(6.4, 0.45 * len(table) + 1.4))
+    _ergo_bars(ax, table)
+    ax.set_xlabel("mean ergonomic loss (80 % CI of the mean; lower is better)")
+    if what:
+        ax.set_title(what, fontsize=9)
+    return _save(fig, out_dir, name)
+
+
+def paper_figure(ergo: pd.DataFrame, realism: pd.DataFrame, simulated: bool, out_dir: Path) -> dict[str, str]:
+    """The paper's figure as one image: the mean ergonomic loss of the study's scenes with 80 %
+    intervals (left) and the realism against the ground truth in [-1, 1] with 95 % intervals
+    (right), for the same methods in the same order, the ground truth first and marked."""
+    methods = [GROUND_TRUTH] + [m for m in realism["method"] if m != GROUND_TRUTH]
+    e = ergo.set_index("source").reindex(methods).reset_index()
+    r = realism.set_index("method").reindex(methods)
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10.5, 0.5 * len(methods) + 1.6), sharey=True,
+                                      constrained_layout=True)  # fmt: skip
+    _ergo_bars(left, e)
+    left.set_xlabel("mean ergonomic loss (80 % CI; lower is better)")
+    y = np.arange(len(methods))[::-1]
+    is_gt = np.array([m == GROUND_TRUTH for m in methods])
+    val = r["realism"].to_numpy(float)
+    err = np.vstack([val - r["ci_low"].to_numpy(float), r["ci_high"].to_numpy(float) - val])
+    right.errorbar(val[~is_gt], y[~is_gt], xerr=err[:, ~is_gt], fmt="o", color=OTHER_COLOR, ecolor="black", capsize=4)
+    right.plot([0], y[is_gt], marker="D", color=GT_COLOR, ls="none")
+    right.annotate("ground truth (reference, 0)", (0, y[is_gt][0]), xytext=(6, 0), textcoords="offset points",
+                   va="center", fontsize=8, color=GT_COLOR)  # fmt: skip
+    right.axvline(0, color=GT_COLOR, ls="--", lw=1)
+    right.set_xlim(-1, 1)
+    right.set_xlabel("realism vs ground truth (95 % CI; < 0: ground truth looked more realistic)")
+    right.grid(axis="x", alpha=0.3)
+    for label in left.get_yticklabels():
+        if label.get_text() == GROUND_TRUTH:
+            label.set_fontweight("bold")
+    if simulated:
+        right.text(0.5, 0.5, "SIMULATED", transform=right.transAxes, ha="center", va="center", fontsize=34,
+                   color=ACCENT, alpha=0.25, rotation=20, fontweight="bold")  # fmt: skip
+        right.set_title("realism: SIMULATED answers (not a real study)", color=ACCENT, fontsize=10, fontweight="bold")
+    else:
+        right.set_title("realism (perceptual study)", fontsize=10)
+    left.set_title("ergonomic loss of the study's scenes", fontsize=10)
+    return _save(fig, out_dir, "paper_figure")
+
+
+def training_chart(histories: dict[str, list[dict[str, float]]], out_dir: Path) -> dict[str, str]:
+    """Cross-entropy and ergonomic loss on the training and validation sets per epoch, per model."""
+    from evalkit.generator.train import draw_histories
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), constrained_layout=True)
+    draw_histories(axes, histories)
+    return _save(fig, out_dir, "training")
 
 
 def activity_chart(table: pd.DataFrame, out_dir: Path) -> dict[str, str]:

@@ -34,21 +34,69 @@ def _order(sources) -> list[str]:
     return sorted(set(sources), key=lambda s: (s != GROUND_TRUTH, s))
 
 
-def ergo_by_source(scores: pd.DataFrame) -> pd.DataFrame:
-    """Mean ``ergo`` per source with the 80 % confidence interval of the mean."""
+def _mean_ci(values: np.ndarray) -> dict:
+    n = len(values)
+    mean = float(values.mean()) if n else math.nan
+    half = Z80 * float(values.std(ddof=1)) / math.sqrt(n) if n > 1 else math.nan
+    return {"n": n, "mean_ergo": mean, "ci80_low": mean - half, "ci80_high": mean + half,
+            "median_ergo": float(np.median(values)) if n else math.nan}  # fmt: skip
+
+
+def _ergo_table(scores: pd.DataFrame, sources: list[str]) -> pd.DataFrame:
+    """Per source: its layouts, how many gave up (never averaged), and the mean ``ergo`` of the
+    complete ones with the 80 % confidence interval of the mean; ``vs_ground_truth`` the relative
+    difference of the means."""
     rows = []
-    for s in _order(scores["source"]):
-        v = scores.loc[scores["source"] == s, "ergo"].dropna().to_numpy(float)
-        n = len(v)
-        mean = float(v.mean()) if n else math.nan
-        half = Z80 * float(v.std(ddof=1)) / math.sqrt(n) if n > 1 else math.nan
-        rows.append({"source": s, "n": n, "mean_ergo": mean, "ci80_low": mean - half, "ci80_high": mean + half,
-                     "median_ergo": float(np.median(v)) if n else math.nan})  # fmt: skip
+    for s in sources:
+        part = scores[scores["source"] == s]
+        gave = part["gave_up"].astype(bool) if "gave_up" in part else pd.Series(False, index=part.index)
+        v = part.loc[~gave, "ergo"].dropna().to_numpy(float)
+        rows.append({"source": s, "layouts": len(part), "gave_up": int(gave.sum()),
+                     "gave_up_share": float(gave.mean()) if len(part) else math.nan, **_mean_ci(v)})  # fmt: skip
     df = pd.DataFrame(rows)
     gt = df.loc[df["source"] == GROUND_TRUTH, "mean_ergo"]
     if len(gt) and gt.iloc[0]:
         df["vs_ground_truth"] = df["mean_ergo"] / gt.iloc[0] - 1
     return df
+
+
+def ergo_by_source(scores: pd.DataFrame) -> pd.DataFrame:
+    """Every generated layout per source: mean ``ergo`` of the complete ones (80 % CI), with the
+    layouts that gave up counted beside it. ``scores`` carries a ``gave_up`` column
+    (:func:`with_gave_up`)."""
+    return _ergo_table(scores, _order(scores["source"]))
+
+
+def study_set_layouts(scores: pd.DataFrame, sets: pd.DataFrame) -> pd.DataFrame:
+    """The rows of ``scores`` in the kept comparison sets: one layout per source per set."""
+    kept = sets.loc[sets["kept"].astype(int) == 1, ["floor_plan_id", "variation"]].astype({"variation": int})
+    keys = scores.astype({"floor_plan_id": str, "variation": int})
+    return keys.merge(kept.astype({"floor_plan_id": str}), on=["floor_plan_id", "variation"], how="inner")
+
+
+def ergo_study_sets(scores: pd.DataFrame, sets: pd.DataFrame) -> pd.DataFrame:
+    """The paper's ergonomic figure: mean ``ergo`` per source over the scenes of the kept sets
+    (those that survive the intersection filter), 80 % CI; a layout that gave up is counted, not
+    averaged (the filter already drops its set when its source takes part in it)."""
+    return _ergo_table(study_set_layouts(scores, sets), _order(scores["source"]))
+
+
+def gave_up_flags(run: RunFolder) -> dict[str, bool]:
+    """``meta.gave_up`` of every layout of the run, by layout id (False where a sampler has none)."""
+    flags: dict[str, bool] = {}
+    for path in sorted(run.layouts_dir.rglob("*.jsonl")):
+        for lay in read_layouts(path):
+            flags[lay.id] = bool(lay.meta.get("gave_up", False))
+    return flags
+
+
+def with_gave_up(scores: pd.DataFrame, run: RunFolder) -> pd.DataFrame:
+    """``scores`` with a ``gave_up`` column read from the layouts themselves."""
+    flags = gave_up_flags(run)
+    missing = sorted(set(scores["id"]) - set(flags))
+    if missing:
+        raise EvalkitError(f"{run.scores_csv}: layout {missing[0]} is not in {run.layouts_dir}; rerun `evalkit score`")
+    return scores.assign(gave_up=scores["id"].map(flags).astype(bool))
 
 
 def activities_by_source(scores: pd.DataFrame) -> pd.DataFrame:

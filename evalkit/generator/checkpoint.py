@@ -94,6 +94,16 @@ def resolve(path: str | Path) -> Path:
     return p
 
 
+def history_path(path: str | Path) -> Path | None:
+    """The per-epoch history ``evalkit train`` wrote for a checkpoint, if it is still beside it:
+    ``<name>-history.csv`` (the demo models, exported files) or the run folder's ``history.csv``."""
+    p = resolve(path)
+    for cand in (p.with_name(f"{p.stem}-history.csv"), p.parent / "history.csv"):
+        if p.is_file() and cand.is_file():
+            return cand
+    return None
+
+
 def _load_native(path: Path) -> Checkpoint:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)

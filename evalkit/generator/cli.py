@@ -17,7 +17,9 @@ from evalkit.arguments import positive_int
 def register(sub: argparse._SubParsersAction) -> None:
     t = sub.add_parser("train", help="train a LayoutEnhancer model from a TOML configuration")
     t.add_argument("config", type=Path, help="training configuration (see configs/train-demo-full.toml)")
-    t.add_argument("--export", type=Path, help="copy the best checkpoint here when training ends")
+    t.add_argument("--export", type=Path,
+                   help="copy the best checkpoint here when training ends, and its history beside it as "
+                        "<name>-history.csv (the report's training figure reads it)")  # fmt: skip
     t.set_defaults(func=cmd_train)
 
     s = sub.add_parser("sample", help="sample layouts from a LayoutEnhancer checkpoint")
@@ -47,7 +49,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.export:
         args.export.parent.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(best, args.export)
-        print(f"exported {best} to {args.export}")
+        shutil.copyfile(best.parent / "history.csv", args.export.with_name(f"{args.export.stem}-history.csv"))
+        print(f"exported {best} to {args.export}, with its history")
     print(f"trained {cfg.variant} in {time.perf_counter() - t0:.0f} s; best checkpoint {best}")
     return 0
 

@@ -529,24 +529,34 @@ def read_history(path: str | Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(fh)]
 
 
+def draw_histories(axes, histories: dict[str, Sequence[dict[str, float]]]) -> None:
+    """The paper's training figure on two axes: cross-entropy (left) and ergonomic loss per token
+    (right) per epoch, validation solid and training dashed, one colour per run. A run that did not
+    measure L_E on its training batches (variants that do not train with it) shows validation only."""
+    colours = {name: f"C{i % 10}" for i, name in enumerate(histories)}
+    for ax, key, label in ((axes[0], "ce", "cross-entropy"), (axes[1], "ergo", "ergonomic loss $L_E$ per token")):
+        for name, hist in histories.items():
+            ep = [h["epoch"] for h in hist]
+            ax.plot(ep, [h[f"val_{key}"] for h in hist], color=colours[name], label=f"{name} (validation)")
+            tr = [h[f"train_{key}"] for h in hist]
+            if not all(math.isnan(v) for v in tr):
+                ax.plot(ep, tr, color=colours[name], ls="--", lw=1, label=f"{name} (train)")
+        ax.set_xlabel("epoch")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+
+
 def plot_histories(histories: dict[str, Sequence[dict[str, float]]], path: str | Path) -> Path:
-    """Validation cross-entropy and ergonomic loss per epoch of several runs (e.g. the four
-    variants) side by side, as in the paper's training figure."""
+    """Cross-entropy and ergonomic loss per epoch, train and validation, of several runs (e.g. the
+    four variants) side by side, as in the paper's training figure."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), constrained_layout=True)
-    for name, hist in histories.items():
-        ep = [h["epoch"] for h in hist]
-        axes[0].plot(ep, [h["val_ce"] for h in hist], label=name)
-        axes[1].plot(ep, [h["val_ergo"] for h in hist], label=name)
-    for ax, label in zip(axes, ("validation cross-entropy", "validation ergonomic loss $L_E$"), strict=True):
-        ax.set_xlabel("epoch")
-        ax.set_ylabel(label)
-        ax.grid(alpha=0.3)
-        ax.legend()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), constrained_layout=True)
+    draw_histories(axes, histories)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=110)
     plt.close(fig)

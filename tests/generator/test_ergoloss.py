@@ -13,7 +13,7 @@ from conftest import FACE_DOWN, FACE_LEFT, FACE_UP, L_SHAPE, batch64, room
 from evalkit import ergonomics
 from evalkit.generator import ergoloss
 from evalkit.generator import tokens as tk
-from evalkit.layout import FloorPlan, Object
+from evalkit.layout import THETA, D, FloorPlan, Object, W, X, Y
 
 
 def test_expected_bins_of_a_confident_prediction_is_its_bin():
@@ -130,7 +130,7 @@ def test_the_ergonomic_term_is_differentiable_in_the_logits():
     # confident, correct logits reproduce the ground truth's score
     perfect = torch.full((2, T, 257), -20.0)
     perfect.scatter_(2, torch.cat([tokens[:, 1:], tokens[:, -1:]], 1).unsqueeze(-1), 20.0)
-    le = ergoloss.ergonomic_term(perfect, tokens, n_rows, gt, bounds)
+    le = ergoloss.ergonomic_term(perfect, tokens, n_rows, gt, bounds) / ergoloss.replaced_counts(n_rows)
     assert le.tolist() == pytest.approx(ergonomics.score(gt).ergo.tolist(), abs=1e-5)
     logits = torch.randn(2, T, 257, generator=torch.Generator().manual_seed(1)).requires_grad_(True)
     le = ergoloss.ergonomic_term(logits, tokens, n_rows, gt, bounds)
@@ -141,3 +141,87 @@ def test_the_ergonomic_term_is_differentiable_in_the_logits():
     assert g[0, 5 : 6 * int(n_rows[0]) - 1][value_slots[5 : 6 * int(n_rows[0]) - 1]].abs().sum() > 0
     assert g[:, :5].abs().sum() == 0  # the room row is not replaced
     assert g[..., 256].abs().sum() == 0  # the stop token is not a value
+
+
+def _token_batch(lays):
+    from evalkit.generator.train import ground_truth_batch
+
+    bounds = tk.Bounds.from_layouts(lays)
+    seqs = [tk.encode_layout(lay, bounds) for lay in lays]
+    T = max(len(s) for s in seqs)
+    tokens = torch.full((len(lays), T), tk.STOP)
+    for i, s in enumerate(seqs):
+        tokens[i, : len(s)] = s
+    n_rows = torch.tensor([len(s) // 6 for s in seqs])
+    verts = [torch.from_numpy(tk.layout_rows(lay).vertices) for lay in lays]
+    return tokens, n_rows, ground_truth_batch(tokens, n_rows, verts, bounds), bounds
+
+
+def _reference_step(logits, tokens, gt, bounds, weights):
+    """The ergonomic part of the reference implementation's training step, written out from its
+    description with evalkit's scoring in place of the reference's: per sample, every value token of
+    every object row is replaced in turn by its windowed expected value (the room row and the
+    category column keep their labels; padding rows are dropped); per activity the scores of those
+    replaced layouts are **summed**; the sample's loss is the mean over its valid activities; the
+    batch's is the mean over samples (weighted by E for full). Each replaced layout is scored in
+    full with ``ergonomics.score``, not through ``replaced_scores``."""
+    lo, span = bounds.ranges()
+    column = {1: THETA, 2: X, 3: Y, 4: W, 5: D}  # token order in a row: category, theta, x, y, w, d
+    plain, weighted = 0.0, 0.0
+    for i in range(tokens.shape[0]):
+        rows = tokens[i, : tokens.shape[1] // 6 * 6].view(-1, 6)
+        mods = []
+        for r in range(1, rows.shape[0]):
+            if (rows[r] == tk.STOP).any():
+                continue  # a padding row
+            for c in range(1, 6):
+                p = torch.softmax(logits[i, 6 * r + c - 1, :256], -1)
+                k = int(torch.argmax(logits[i, 6 * r + c - 1, :256]))
+                g = p * torch.exp(-0.5 * (torch.arange(256.0) - k) ** 2)
+                vbar = (g * torch.arange(256.0)).sum() / g.sum()
+                value = lo[c - 1] + vbar * span[c - 1] / 255  # de-quantised with the min/max values
+                boxes = gt.boxes[i].clone()
+                boxes = boxes.index_put((torch.tensor(r - 1), torch.tensor(column[c])), value.float())
+                mods.append(boxes)
+        n = len(mods)
+        one = replace(gt, category=gt.category[i : i + 1].expand(n, -1), boxes=torch.stack(mods),
+                      height=gt.height[i : i + 1].expand(n, -1), mask=gt.mask[i : i + 1].expand(n, -1),
+                      vertices=gt.vertices[i : i + 1].expand(n, -1, -1),
+                      vertex_mask=gt.vertex_mask[i : i + 1].expand(n, -1))  # fmt: skip
+        res = ergonomics.score(one)
+        total, valid = 0.0, 0
+        for a in ergonomics.ACTIVITIES:
+            if bool(res.possible[a][0]):
+                total = total + res.terms[a].sum()
+                valid += 1
+        loss = total / max(valid, 1)
+        plain = plain + loss
+        weighted = weighted + loss * weights[i]
+    return plain / tokens.shape[0], weighted / tokens.shape[0]
+
+
+def test_the_ergonomic_term_sums_over_tokens_as_the_reference_step_does():
+    """Loss-only's ``mean(L_E)`` and full's ``mean(L_E E)`` equal the reference's batch ergonomic
+    loss on the same logits, in value and in gradient; the per-token mean is that over the count."""
+    from evalkit.generator.train import combine
+
+    lays = _layouts()
+    tokens, n_rows, gt, bounds = _token_batch(lays)
+    logits = (3 * torch.randn(*tokens.shape, 257, generator=torch.Generator().manual_seed(3))).requires_grad_(True)
+    weights = torch.tensor([0.2, 0.7, 0.5])
+    ref_plain, ref_weighted = _reference_step(logits, tokens, gt, bounds, weights)
+    le = ergoloss.ergonomic_term(logits, tokens, n_rows, gt, bounds)
+    zero = torch.zeros(len(lays))
+    ours_plain = combine("loss-only", zero, le, weights)
+    ours_weighted = combine("full", zero, le, weights)
+    assert float(ours_plain.detach()) == pytest.approx(float(ref_plain.detach()), rel=1e-5)
+    assert float(ours_weighted.detach()) == pytest.approx(float(ref_weighted.detach()), rel=1e-5)
+    (g_ref,) = torch.autograd.grad(ref_plain, logits, retain_graph=True)
+    (g_ours,) = torch.autograd.grad(ours_plain, logits, retain_graph=True)
+    assert torch.allclose(g_ours, g_ref, rtol=1e-4, atol=1e-7) and g_ref.abs().sum() > 0
+    (g_ref,) = torch.autograd.grad(ref_weighted, logits, retain_graph=True)
+    (g_ours,) = torch.autograd.grad(ours_weighted, logits)
+    assert torch.allclose(g_ours, g_ref, rtol=1e-4, atol=1e-7)
+    # the scale: 5 tokens per object row, so the sum is the per-token mean times 5 (rows - 1)
+    assert ergoloss.replaced_counts(n_rows).tolist() == [5 * len(lay.objects) for lay in lays]
+    assert float(le[0].detach()) > 5 * len(lays[0].objects) * 0.05  # a sum, not a mean of values below 1

@@ -46,9 +46,11 @@ def test_batch_losses_follow_the_variant_on_a_real_batch():
     w = batch.weights
     assert float(losses["baseline"][0].detach()) == pytest.approx(float(ce.mean()))
     assert float(losses["weight-only"][0]) == pytest.approx(float((ce * (1 - w)).mean()))
-    assert float(losses["loss-only"][0]) == pytest.approx(float(ce.mean() + le.mean()))
-    assert float(losses["full"][0]) == pytest.approx(float((ce * (1 - w)).mean() + (le * w).mean()))
-    assert (w > 0).all() and (w < 1).all() and (le > 0).all()
+    # the loss sums L_E over a sample's replaced tokens; the returned L_E is per token
+    n = 5 * (batch.n_rows - 1)
+    assert float(losses["loss-only"][0]) == pytest.approx(float(ce.mean() + (le * n).mean()))
+    assert float(losses["full"][0]) == pytest.approx(float((ce * (1 - w)).mean() + (le * n * w).mean()))
+    assert (w > 0).all() and (w < 1).all() and (le > 0).all() and (le < 1.5).all()
 
 
 def test_largest_first_data_keeps_furniture_sorted_by_footprint_through_every_augmentation():

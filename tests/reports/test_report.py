@@ -50,7 +50,8 @@ def test_pipeline_makes_every_stage_output(run):
               run.report_dir / "index.html", run.report_dir / "headline.json"):
         assert p.exists(), p
     figs = sorted(p.name for p in (run.report_dir / "figures").iterdir())
-    for name in ("ergo_by_source", "realism", "study_funnel", "geometry_by_source", "category_frequencies"):
+    for name in ("ergo_study_sets", "paper_figure", "realism", "study_funnel", "geometry_by_source",
+                 "category_frequencies"):
         assert f"{name}.png" in figs and f"{name}.pdf" in figs
 
 
@@ -65,20 +66,27 @@ def test_rerun_skips_up_to_date_stages(run, capsys):
 def test_headline_numbers_equal_a_recomputation_from_the_csvs(run):
     head = json.loads((run.report_dir / "headline.json").read_text())
     scores = pd.read_csv(run.scores_csv)
-    for source, value in head["mean_ergo"].items():
+    sets = pd.read_csv(run.sets_csv, keep_default_na=False)
+    kept = sets.loc[sets["kept"] == 1, ["floor_plan_id", "variation"]]
+    in_sets = scores.merge(kept, on=["floor_plan_id", "variation"])
+    for source, value in head["mean_ergo_all_complete_layouts"].items():
         assert value == pytest.approx(scores.loc[scores["source"] == source, "ergo"].mean(), rel=1e-12)
-    gt = scores.loc[scores["source"] == "ground-truth", "ergo"].mean()
-    for source, value in head["ergo_vs_ground_truth"].items():
-        assert value == pytest.approx(scores.loc[scores["source"] == source, "ergo"].mean() / gt - 1, rel=1e-9)
+    for source, value in head["mean_ergo_study_sets"].items():
+        part = in_sets.loc[in_sets["source"] == source, "ergo"]
+        assert head["scenes_study_sets"][source] == len(part) == len(kept)  # one layout per source per set
+        assert value == pytest.approx(part.mean(), rel=1e-12)
+    gt = in_sets.loc[in_sets["source"] == "ground-truth", "ergo"].mean()
+    for source, value in head["ergo_vs_ground_truth_study_sets"].items():
+        assert value == pytest.approx(in_sets.loc[in_sets["source"] == source, "ergo"].mean() / gt - 1, rel=1e-9)
+    assert set(head["gave_up_all_layouts"].values()) == {0}  # these samplers never give up
     realism = pd.read_csv(run.results_dir / "realism.csv")
     assert head["realism"] == pytest.approx(dict(zip(realism["method"], realism["realism"], strict=True)))
-    sets = pd.read_csv(run.sets_csv, keep_default_na=False)
     assert (head["sets_kept"], head["sets"]) == (int(sets["kept"].sum()), len(sets))
     for source, value in head["with_intersection"].items():
         assert value == pytest.approx((scores.loc[scores["source"] == source, "collisions"] > 0).mean())
     assert head["simulated"] is True
     # the 80 % interval in the table is mean ± z·sd/√n
-    table = pd.read_csv(run.report_dir / "tables" / "ergo_by_source.csv").set_index("source")
+    table = pd.read_csv(run.report_dir / "tables" / "ergo_all_layouts.csv").set_index("source")
     v = scores.loc[scores["source"] == "retrieval", "ergo"]
     half = 1.2815515655446004 * v.std(ddof=1) / math.sqrt(len(v))
     assert table.loc["retrieval", "ci80_high"] == pytest.approx(v.mean() + half, rel=1e-5)
