@@ -1,8 +1,13 @@
-"""The shipped demo models on the synthetic validation floor plans: validation cross-entropy per
-variant, and the mean ergonomic loss of their room-conditioned layouts against the ground truth of
-the same floor plans (layouts that gave up left out), all measured in one run.
+"""The shipped demo models on the synthetic validation floor plans, against the ground truth and the
+retrieval baseline of the same floor plans, all measured in one run: validation cross-entropy, the
+mean ergonomic loss with its 80 % interval over complete layouts (a layout that gave up is counted,
+never averaged), the share that gave up, bedrooms with a bed, the category KL(ground truth || source)
+and the cost of checked sampling against unchecked sampling of the same model.
 
-    .venv/bin/python benchmarks/demo_models.py [--rooms 200] [--n 4]
+    .venv/bin/python benchmarks/demo_models.py [--rooms 200] [--n 20] [--ratio-rooms 50]
+
+Targets (the demo models' brief): full's interval below baseline's without overlap; gave up <= 1 %;
+a bed in every bedroom; KL <= 0.05; checked <= 2x unchecked.
 """
 
 from __future__ import annotations
@@ -11,15 +16,18 @@ import argparse
 import math
 import statistics
 import time
+from collections import Counter
 
 import torch
 
-from evalkit import collisions, ergonomics
+from baselines.reference import RetrievalSampler
+from evalkit import ergonomics
 from evalkit.datasets import synthetic
 from evalkit.generator import checkpoint as ck
 from evalkit.generator.sampler import LayoutEnhancerSampler
 from evalkit.generator.train import LayoutData, evaluate
-from evalkit.layout import to_batch
+from evalkit.layout import Layout
+from reports.tables import category_kl
 
 Z80 = 1.2815515655446004  # two-sided 80 % normal quantile
 BEDS = ("bed", "single_bed", "kids_bed")
@@ -31,40 +39,60 @@ def mean_ci(values: list[float]) -> str:
     return f"{m:.3f} [{m - half:.3f}, {m + half:.3f}]"
 
 
+def furniture(lays: list[Layout]) -> Counter:
+    return Counter(o.category for lay in lays for o in lay.objects if not o.is_opening)
+
+
+def timed(sampler, conditions, n: int, seed: int) -> tuple[float, list[Layout]]:
+    t0 = time.perf_counter()
+    out = sampler.sample(conditions, n, seed=seed)
+    return time.perf_counter() - t0, [lay for lays in out for lay in lays]
+
+
+def row(name: str, val_ce: str, lays: list[Layout], truth: Counter, ratio: str) -> str:
+    complete = [lay for lay in lays if not lay.meta.get("gave_up")]
+    ergo = [r["ergo"] for r in ergonomics.score_layouts(complete)]
+    gave = len(lays) - len(complete)
+    bed = sum(any(o.category in BEDS for o in lay.furniture) for lay in lays) / len(lays)
+    kl = category_kl(truth, furniture(lays))
+    return (f"{name:<14}{val_ce:>8}{mean_ci(ergo):>26}{gave:>7} ({gave / len(lays):>5.1%})"
+            f"{bed:>9.1%}{kl:>8.3f}{ratio:>18}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rooms", type=int, default=200, help="validation floor plans (the demo models' val split)")
-    ap.add_argument("--n", type=int, default=4, help="layouts per floor plan and variant")
+    ap.add_argument("--n", type=int, default=20, help="layouts per floor plan and source")
+    ap.add_argument("--ratio-rooms", type=int, default=50, help="floor plans for the checked/unchecked timing")
+    ap.add_argument("--train-rooms", type=int, default=2000, help="training rooms retrieval draws from")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     val = synthetic.generate("bedroom", args.rooms, split="val", seed=0)
     conditions = [lay.condition() for lay in val]
-    gt = [r["ergo"] for r in ergonomics.score_layouts(val)]
-    gt_coll = float(collisions.check(to_batch(val)).colliding().float().mean())
-    print(f"synthetic bedrooms, val split (seed 0): {len(val)} floor plans, {args.n} layouts each per variant")
-    head = f"{'source':<14}{'val CE':>8}{'  mean ergo [80% CI]':>26}{'collide':>9}"
-    print(head + f"{'rejected/layout':>17}{'gave up':>9}{'with a bed':>12}{'layouts/s':>11}")
-    gt_bed = sum(any(o.category in BEDS for o in lay.furniture) for lay in val) / len(val)
-    print(f"{'ground truth':<14}{'':>8}{mean_ci(gt):>26}{gt_coll:>9.1%}{'':>17}{'':>9}{gt_bed:>12.1%}")
+    truth = furniture(val)
+    print(f"synthetic bedrooms, val split (seed 0): {len(val)} floor plans, {args.n} layouts each per source; "
+          f"checked/unchecked timed on {min(args.ratio_rooms, len(val))} floor plans x {args.n}")  # fmt: skip
+    print(f"{'source':<14}{'val CE':>8}{'mean ergo [80% CI]':>26}{'gave up':>15}{'beds':>9}{'KL':>8}"
+          f"{'checked/unchecked':>18}")  # fmt: skip
+    print(row("ground truth", "", val, truth, ""))
+    retrieval = RetrievalSampler(synthetic.generate("bedroom", args.train_rooms, split="train", seed=0))
+    print(row("retrieval", "", timed(retrieval, conditions, args.n, args.seed)[1], truth, ""))
+    few = conditions[: args.ratio_rooms]
     for variant in ck.DEMO_VARIANTS:
         sampler = LayoutEnhancerSampler(f"demo-{variant}")
+        free = LayoutEnhancerSampler(f"demo-{variant}", intersection_check=False)
         order = sampler.ckpt.training.get("config", {}).get("order", "random")  # the order it was trained in
         data = LayoutData(val, sampler.ckpt.bounds, sampler.ckpt.config, order)
         val_ce, _ = evaluate(sampler.ckpt.model, data, 64, variant, 1.0)
-        t0 = time.perf_counter()
-        lays = [lay for lays in sampler.sample(conditions, args.n, seed=args.seed) for lay in lays]
-        dt = time.perf_counter() - t0
-        # a layout that gave up is no sample of the model (the study's filter drops its sets too)
-        complete = [lay for lay in lays if not lay.meta["gave_up"]]
-        ergo = [r["ergo"] for r in ergonomics.score_layouts(complete)]
-        coll = float(collisions.check(to_batch(lays)).colliding().float().mean())
-        rej = sum(lay.meta["rejected"] for lay in lays) / len(lays)
-        gave_up = 1 - len(complete) / len(lays)
-        bed = sum(any(o.category in BEDS for o in lay.furniture) for lay in lays) / len(lays)
-        print(f"{variant:<14}{val_ce:>8.4f}{mean_ci(ergo):>26}{coll:>9.1%}{rej:>17.1f}{gave_up:>9.1%}{bed:>12.1%}"
-              f"{len(lays) / dt:>11.1f}")  # fmt: skip
+        _, lays = timed(sampler, conditions, args.n, args.seed)
+        # checked and unchecked side by side, alternating, the faster of two runs each (a noisy machine)
+        t_on, t_off = math.inf, math.inf
+        for _ in range(2):
+            t_on = min(t_on, timed(sampler, few, args.n, args.seed)[0])
+            t_off = min(t_off, timed(free, few, args.n, args.seed)[0])
+        print(row(variant, f"{val_ce:.4f}", lays, truth, f"{t_on / t_off:.2f}x"))
 
 
 if __name__ == "__main__":

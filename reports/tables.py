@@ -136,6 +136,18 @@ def geometry_by_source(scores: pd.DataFrame, sets: pd.DataFrame | None, min_insi
     return pd.DataFrame(rows)
 
 
+def category_kl(truth: Counter, other: Counter) -> float:
+    """``KL(truth || other)`` of two furniture category distributions (counts), with 1e-6 smoothing,
+    as ATISS reports it."""
+    cats = CATEGORIES[3:]
+    p = np.array([truth[c] for c in cats], float)
+    q = np.array([other[c] for c in cats], float)
+    p = p / max(p.sum(), 1) + 1e-6
+    q = q / max(q.sum(), 1) + 1e-6
+    p, q = p / p.sum(), q / q.sum()
+    return float(np.sum(p * np.log(p / q)))
+
+
 def categories_by_source(run: RunFolder, sources: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Category frequencies of the furniture per source, the KL divergence of each source's
     distribution from the ground truth's (``KL(gt || source)``, as ATISS reports it, with 1e-6
@@ -159,10 +171,8 @@ def categories_by_source(run: RunFolder, sources: list[str]) -> tuple[pd.DataFra
     freq = freq.div(freq.sum(axis=0).replace(0, 1), axis=1)
     freq.index.name = "category"
     stats = []
-    p = freq[GROUND_TRUTH].to_numpy() + 1e-6 if GROUND_TRUTH in freq else None
     for s in sources:
-        q = freq[s].to_numpy() + 1e-6
-        kl = float(np.sum(p / p.sum() * np.log((p / p.sum()) / (q / q.sum())))) if p is not None else math.nan
+        kl = category_kl(counts[GROUND_TRUTH], counts[s]) if GROUND_TRUTH in counts else math.nan
         n = np.asarray(per_layout[s] or [0])
         stats.append({"source": s, "kl_to_ground_truth": kl, "mean_objects": float(n.mean()),
                       "min_objects": int(n.min()), "max_objects": int(n.max())})  # fmt: skip

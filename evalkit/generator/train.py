@@ -37,6 +37,7 @@ from evalkit.io import atomic_write
 from evalkit.layout import Layout, LayoutBatch
 
 VARIANTS = ("baseline", "weight-only", "loss-only", "full")
+REDUCTIONS = ("sum", "mean")  # of L_E over a sample's replaced tokens, in the loss
 HISTORY_COLUMNS = ("epoch", "train_ce", "train_ergo", "val_ce", "val_ergo", "lr", "seconds")
 
 
@@ -66,6 +67,9 @@ class TrainConfig:
     order: str = "random"  # furniture row order: "random" (shuffled each time, as the reference) or "largest-first"
     threads: int = 0  # 0: torch's default
     eval_train_ergo: bool = False  # also measure L_E on training batches of variants that do not use it
+    # L_E of a sample in the loss: "sum" over its replaced tokens, as the reference's training step
+    # takes it; "mean" over them, how evalkit trained before (about 1/55 of the pull)
+    ergo_reduction: str = "sum"
 
     def model_config(self) -> ModelConfig:
         opts = dict(self.model)
@@ -76,19 +80,18 @@ class TrainConfig:
                 "epochs": self.epochs, "batch_size": self.batch_size, "lr": self.lr,
                 "warmup_epochs": self.warmup_epochs, "weight_decay": self.weight_decay,
                 "grad_clip": self.grad_clip, "sigma": self.sigma, "seed": self.seed, "order": self.order,
-                "eval_train_ergo": self.eval_train_ergo}  # fmt: skip
+                "eval_train_ergo": self.eval_train_ergo, "ergo_reduction": self.ergo_reduction}  # fmt: skip
 
     def fingerprint(self) -> str:
         d = self.to_json()
         d.pop("out")
-        d["ergo_reduction"] = "sum"  # L_E summed over replaced tokens: a run begun with the old mean never resumes
         return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
 
 
 _TRAIN_KEYS: dict[str, tuple[type, ...]] = {
     "variant": (str,), "epochs": (int,), "batch_size": (int,), "lr": (float, int), "warmup_epochs": (float, int),
     "weight_decay": (float, int), "grad_clip": (float, int), "sigma": (float, int), "seed": (int,),
-    "threads": (int,), "out": (str,), "eval_train_ergo": (bool,), "order": (str,),
+    "threads": (int,), "out": (str,), "eval_train_ergo": (bool,), "order": (str,), "ergo_reduction": (str,),
 }  # fmt: skip
 _DATA_KEYS = {"kind": (str,), "room_type": (str,), "train_rooms": (int,), "val_rooms": (int,), "seed": (int,),
               "train": (str,), "val": (str,)}  # fmt: skip
@@ -117,7 +120,8 @@ def read_config(path: str | Path) -> TrainConfig:
     [data]              # kind = "synthetic" (room_type, train_rooms, val_rooms, seed) or "jsonl" (train, val)
     [model]             # preset = "paper" | "small" | "demo" | "tiny", plus any size/room-encoder override
     [train]             # variant, epochs, batch_size, lr, warmup_epochs, weight_decay, grad_clip, sigma,
-                        # seed, order (random | largest-first), threads, out (relative to the config's folder)
+                        # seed, order (random | largest-first), ergo_reduction (sum | mean), threads,
+                        # out (relative to the config's folder)
     ```
     """
     from evalkit.run import load_toml
@@ -150,6 +154,8 @@ def _validate(cfg: TrainConfig, path: Path | str) -> None:
         raise bad("train", "variant", f"must be one of {', '.join(VARIANTS)}, got {cfg.variant!r}")
     if cfg.order not in ORDERS:
         raise bad("train", "order", f"must be one of {', '.join(ORDERS)}, got {cfg.order!r}")
+    if cfg.ergo_reduction not in REDUCTIONS:
+        raise bad("train", "ergo_reduction", f"must be one of {', '.join(REDUCTIONS)}, got {cfg.ergo_reduction!r}")
     for key in ("epochs", "batch_size"):
         if getattr(cfg, key) < 1:
             raise bad("train", key, f"must be at least 1, got {getattr(cfg, key)}")
@@ -333,11 +339,13 @@ def uses_ergo(variant: str) -> bool:
 
 
 def batch_loss(model: LayoutTransformer, batch: Batch, variant: str, bounds: tk.Bounds, sigma: float = 1.0,
-               with_ergo: bool | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:  # fmt: skip
+               with_ergo: bool | None = None, reduction: str = "sum",
+               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:  # fmt: skip
     """Loss, per-sample CE and per-sample L_E per replaced token (None when not computed) of one batch.
 
-    The loss takes L_E summed over a sample's replaced tokens, as the reference does; the returned
-    L_E is that sum over the number of tokens, the scale training histories and plots report.
+    The loss takes L_E summed over a sample's replaced tokens, as the reference does (``reduction
+    = "mean"``: averaged, as evalkit did before); the returned L_E is always the per-token mean, the
+    scale training histories and plots report.
     """
     logits = model(batch.tokens, room_masks=batch.masks)
     ce = sample_ce(logits, batch.tokens, batch.n_rows)
@@ -346,7 +354,7 @@ def batch_loss(model: LayoutTransformer, batch: Batch, variant: str, bounds: tk.
         return combine(variant, ce, None, batch.weights), ce, None
     le_sum = ergoloss.ergonomic_term(logits, batch.tokens, batch.n_rows, batch.gt, bounds, sigma)
     le_mean = le_sum / ergoloss.replaced_counts(batch.n_rows).clamp_min(1).to(le_sum.dtype)
-    return combine(variant, ce, le_sum, batch.weights), ce, le_mean
+    return combine(variant, ce, le_sum if reduction == "sum" else le_mean, batch.weights), ce, le_mean
 
 
 # ----------------------------------------------------------------------------------------------
@@ -442,7 +450,8 @@ def train(cfg: TrainConfig, *, progress: bool = True, stop_after: int | None = N
         n_le = 0
         for s in range(0, len(order), cfg.batch_size):
             batch = train_data.batch(order[s : s + cfg.batch_size], rng)
-            loss, ce, le = batch_loss(model, batch, cfg.variant, bounds, cfg.sigma, with_ergo=cfg.eval_train_ergo)
+            loss, ce, le = batch_loss(model, batch, cfg.variant, bounds, cfg.sigma, with_ergo=cfg.eval_train_ergo,
+                                      reduction=cfg.ergo_reduction)  # fmt: skip
             opt.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip:
@@ -537,14 +546,17 @@ def draw_histories(axes, histories: dict[str, Sequence[dict[str, float]]]) -> No
     for ax, key, label in ((axes[0], "ce", "cross-entropy"), (axes[1], "ergo", "ergonomic loss $L_E$ per token")):
         for name, hist in histories.items():
             ep = [h["epoch"] for h in hist]
-            ax.plot(ep, [h[f"val_{key}"] for h in hist], color=colours[name], label=f"{name} (validation)")
+            ax.plot(ep, [h[f"val_{key}"] for h in hist], color=colours[name], label=name)
             tr = [h[f"train_{key}"] for h in hist]
             if not all(math.isnan(v) for v in tr):
-                ax.plot(ep, tr, color=colours[name], ls="--", lw=1, label=f"{name} (train)")
+                ax.plot(ep, tr, color=colours[name], ls="--", lw=1)
         ax.set_xlabel("epoch")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
+    handles, labels = axes[1].get_legend_handles_labels()
+    handles += [axes[1].plot([], [], color="grey")[0], axes[1].plot([], [], color="grey", ls="--", lw=1)[0]]
+    labels += ["validation", "train"]
+    axes[1].legend(handles, labels, fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), frameon=False)
 
 
 def plot_histories(histories: dict[str, Sequence[dict[str, float]]], path: str | Path) -> Path:

@@ -51,6 +51,12 @@ def test_batch_losses_follow_the_variant_on_a_real_batch():
     assert float(losses["loss-only"][0]) == pytest.approx(float(ce.mean() + (le * n).mean()))
     assert float(losses["full"][0]) == pytest.approx(float((ce * (1 - w)).mean() + (le * n * w).mean()))
     assert (w > 0).all() and (w < 1).all() and (le > 0).all() and (le < 1.5).all()
+    # "mean": L_E averaged over the tokens in the loss, as evalkit trained before
+    with torch.no_grad():
+        old = {v: tr.batch_loss(model, batch, v, bounds, reduction="mean") for v in ("loss-only", "full")}
+    assert float(old["loss-only"][0]) == pytest.approx(float(ce.mean() + le.mean()))
+    assert float(old["full"][0]) == pytest.approx(float((ce * (1 - w)).mean() + (le * w).mean()))
+    assert torch.equal(old["full"][2], le)
 
 
 def test_largest_first_data_keeps_furniture_sorted_by_footprint_through_every_augmentation():
@@ -162,6 +168,7 @@ def test_a_killed_run_resumes_to_the_same_model(tmp_path):
         ('[data]\nkind = "jsonl"\ntrain = "missing.jsonl"\nval = "v.jsonl"', "[data] train: no such file"),
         ("[optim]\nlr = 1", "[optim]: unknown section"),
         ('[train]\norder = "smallest-first"', "[train] order: must be one of random, largest-first"),
+        ('[train]\nergo_reduction = "max"', "[train] ergo_reduction: must be one of sum, mean"),
         ("[train]\nepochs = [", "train.toml"),
     ],
 )
