@@ -116,3 +116,22 @@ def test_report_opens_in_chromium_with_every_figure_and_table(run, tmp_path):
         page.screenshot(path=str(tmp_path / "report.png"), full_page=True)
         browser.close()
     assert (tmp_path / "report.png").stat().st_size > 10_000
+
+
+def test_a_layout_that_gave_up_is_counted_never_averaged():
+    from reports import tables
+
+    scores = pd.DataFrame({"id": list("abcdef"), "source": ["ground-truth"] * 2 + ["gen"] * 4,
+                           "floor_plan_id": ["r0", "r1", "r0", "r1", "r0", "r1"], "variation": [0, 0, 0, 0, 1, 1],
+                           "ergo": [0.5, 0.7, 1.0, 0.0, 0.8, 0.9], "gave_up": [False, False, False, True, False, False]})
+    sets = pd.DataFrame({"floor_plan_id": ["r0", "r1", "r0", "r1"], "variation": [0, 0, 1, 1], "kept": [1, 1, 0, 1]})
+    every = tables.ergo_by_source(scores).set_index("source")
+    assert every.loc["gen", "mean_ergo"] == pytest.approx((1.0 + 0.8 + 0.9) / 3)  # the empty room's 0.0 left out
+    assert (every.loc["gen", "layouts"], every.loc["gen", "gave_up"], every.loc["gen", "n"]) == (4, 1, 3)
+    assert every.loc["gen", "gave_up_share"] == pytest.approx(0.25)
+    study = tables.ergo_study_sets(scores, sets).set_index("source")
+    # kept sets (r0, 0), (r1, 0), (r1, 1); gen's layout of (r1, 0) gave up, (r0, 1) is in no kept set
+    assert study.loc["gen", "mean_ergo"] == pytest.approx((1.0 + 0.9) / 2)
+    assert (study.loc["gen", "layouts"], study.loc["gen", "gave_up"]) == (3, 1)
+    assert study.loc["ground-truth", "mean_ergo"] == pytest.approx(0.6)
+    assert study.loc["gen", "vs_ground_truth"] == pytest.approx(0.95 / 0.6 - 1)
