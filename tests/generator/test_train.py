@@ -122,9 +122,15 @@ def _history(run) -> list[dict]:
 
 @pytest.mark.slow
 def test_a_tiny_training_run_lowers_the_loss_and_writes_its_files(tmp_path):
-    cfg = tr.read_config(_config(tmp_path))
+    path = _config(tmp_path)
+    cfg = tr.read_config(path)
     best = tr.train(cfg, progress=False)
     rows = _history(tmp_path / "run")
+    assert ck.history_path(best) == tmp_path / "run" / "history.csv"
+    # exporting (the run is trained: nothing to do but copy) puts the history beside the copy
+    assert main(["train", str(path), "--export", str(tmp_path / "out" / "mine.pt")]) == 0
+    assert (tmp_path / "out" / "mine-history.csv").read_text() == (tmp_path / "run" / "history.csv").read_text()
+    assert ck.history_path(tmp_path / "out" / "mine.pt") == tmp_path / "out" / "mine-history.csv"
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
     assert float(rows[-1]["train_ce"]) < float(rows[0]["train_ce"])
     assert float(rows[-1]["val_ce"]) < float(rows[0]["val_ce"]) < math.log(257)

@@ -9,11 +9,13 @@ import json
 import math
 import re
 from html import unescape
+from pathlib import Path
 
 import pandas as pd
 import pytest
 
 from evalkit.cli import main
+from evalkit.generator import checkpoint as ck
 from evalkit.layout import read_layouts
 from evalkit.run import RunFolder
 
@@ -100,3 +102,15 @@ def test_the_demo_headline_equals_a_recomputation_by_hand(run):
     for s, w in want.items():
         assert cards[s] == f"{w['study']:.3f}"
         assert f"{w['scenes']} scenes" in notes[s] and f"{w['gave_up']} of {w['layouts']} layouts gave up" in notes[s]
+
+
+@pytest.mark.slow
+def test_the_demo_report_shows_the_papers_figure_and_the_training_curves(run):
+    figs = run.report_dir / "figures"
+    assert (figs / "paper_figure.png").stat().st_size > 10_000 and (figs / "training.png").stat().st_size > 10_000
+    hist = pd.read_csv(run.report_dir / "tables" / "training_histories.csv")
+    assert set(hist["model"]) == {"demo-full", "demo-baseline"}  # the shipped histories, once per checkpoint
+    shipped = pd.read_csv(Path(ck.DEMO_DIR) / "demo-full-history.csv")
+    assert hist.loc[hist["model"] == "demo-full", "val_ergo"].tolist() == pytest.approx(shipped["val_ergo"].tolist())
+    page = (run.report_dir / "index.html").read_text()
+    assert 'id="paper-figure"' in page and 'id="training"' in page and "SIMULATED" in page

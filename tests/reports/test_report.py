@@ -123,7 +123,8 @@ def test_a_layout_that_gave_up_is_counted_never_averaged():
 
     scores = pd.DataFrame({"id": list("abcdef"), "source": ["ground-truth"] * 2 + ["gen"] * 4,
                            "floor_plan_id": ["r0", "r1", "r0", "r1", "r0", "r1"], "variation": [0, 0, 0, 0, 1, 1],
-                           "ergo": [0.5, 0.7, 1.0, 0.0, 0.8, 0.9], "gave_up": [False, False, False, True, False, False]})
+                           "ergo": [0.5, 0.7, 1.0, 0.0, 0.8, 0.9],
+                           "gave_up": [False, False, False, True, False, False]})
     sets = pd.DataFrame({"floor_plan_id": ["r0", "r1", "r0", "r1"], "variation": [0, 0, 1, 1], "kept": [1, 1, 0, 1]})
     every = tables.ergo_by_source(scores).set_index("source")
     assert every.loc["gen", "mean_ergo"] == pytest.approx((1.0 + 0.8 + 0.9) / 3)  # the empty room's 0.0 left out
