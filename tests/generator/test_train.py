@@ -46,9 +46,17 @@ def test_batch_losses_follow_the_variant_on_a_real_batch():
     w = batch.weights
     assert float(losses["baseline"][0].detach()) == pytest.approx(float(ce.mean()))
     assert float(losses["weight-only"][0]) == pytest.approx(float((ce * (1 - w)).mean()))
-    assert float(losses["loss-only"][0]) == pytest.approx(float(ce.mean() + le.mean()))
-    assert float(losses["full"][0]) == pytest.approx(float((ce * (1 - w)).mean() + (le * w).mean()))
-    assert (w > 0).all() and (w < 1).all() and (le > 0).all()
+    # the loss sums L_E over a sample's replaced tokens; the returned L_E is per token
+    n = 5 * (batch.n_rows - 1)
+    assert float(losses["loss-only"][0]) == pytest.approx(float(ce.mean() + (le * n).mean()))
+    assert float(losses["full"][0]) == pytest.approx(float((ce * (1 - w)).mean() + (le * n * w).mean()))
+    assert (w > 0).all() and (w < 1).all() and (le > 0).all() and (le < 1.5).all()
+    # "mean": L_E averaged over the tokens in the loss, as evalkit trained before
+    with torch.no_grad():
+        old = {v: tr.batch_loss(model, batch, v, bounds, reduction="mean") for v in ("loss-only", "full")}
+    assert float(old["loss-only"][0]) == pytest.approx(float(ce.mean() + le.mean()))
+    assert float(old["full"][0]) == pytest.approx(float((ce * (1 - w)).mean() + (le * w).mean()))
+    assert torch.equal(old["full"][2], le)
 
 
 def test_largest_first_data_keeps_furniture_sorted_by_footprint_through_every_augmentation():
@@ -114,9 +122,15 @@ def _history(run) -> list[dict]:
 
 @pytest.mark.slow
 def test_a_tiny_training_run_lowers_the_loss_and_writes_its_files(tmp_path):
-    cfg = tr.read_config(_config(tmp_path))
+    path = _config(tmp_path)
+    cfg = tr.read_config(path)
     best = tr.train(cfg, progress=False)
     rows = _history(tmp_path / "run")
+    assert ck.history_path(best) == tmp_path / "run" / "history.csv"
+    # exporting (the run is trained: nothing to do but copy) puts the history beside the copy
+    assert main(["train", str(path), "--export", str(tmp_path / "out" / "mine.pt")]) == 0
+    assert (tmp_path / "out" / "mine-history.csv").read_text() == (tmp_path / "run" / "history.csv").read_text()
+    assert ck.history_path(tmp_path / "out" / "mine.pt") == tmp_path / "out" / "mine-history.csv"
     assert [int(r["epoch"]) for r in rows] == [1, 2, 3]
     assert float(rows[-1]["train_ce"]) < float(rows[0]["train_ce"])
     assert float(rows[-1]["val_ce"]) < float(rows[0]["val_ce"]) < math.log(257)
@@ -160,6 +174,7 @@ def test_a_killed_run_resumes_to_the_same_model(tmp_path):
         ('[data]\nkind = "jsonl"\ntrain = "missing.jsonl"\nval = "v.jsonl"', "[data] train: no such file"),
         ("[optim]\nlr = 1", "[optim]: unknown section"),
         ('[train]\norder = "smallest-first"', "[train] order: must be one of random, largest-first"),
+        ('[train]\nergo_reduction = "max"', "[train] ergo_reduction: must be one of sum, mean"),
         ("[train]\nepochs = [", "train.toml"),
     ],
 )
