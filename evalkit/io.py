@@ -4,11 +4,12 @@ leaves a half-written file where a finished one is expected."""
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import IO
+from typing import IO, Any
 
 
 def _default_mode() -> int:
@@ -52,3 +53,12 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", **kwargs) -> Iterator
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def append_log(path: str | os.PathLike, record: Mapping[str, Any]) -> None:
+    """Append one JSON line to a log: timings and other facts that differ between runs live there,
+    not in the outputs, so the same inputs and seed give the same output bytes."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a", encoding="utf-8") as fh:
+        fh.write(json.dumps(dict(record), sort_keys=True) + "\n")

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from evalkit.errors import EvalkitError
-from evalkit.io import atomic_write
+from evalkit.io import append_log, atomic_write
 from evalkit.run import GROUND_TRUTH, RunFolder, set_id
 
 VOLATILE_META = ("time_s",)  # wall-clock facts go to the run log, so layout files are reproducible
@@ -73,10 +73,7 @@ def write_manifest(run: RunFolder, manifest: dict[str, Any]) -> None:
 
 def log_event(run: RunFolder, stage: str, **fields: Any) -> None:
     """Append to ``logs/<stage>.jsonl``: timings and other facts that differ between runs."""
-    path = run.root / "logs" / f"{stage}.jsonl"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a", encoding="utf-8") as fh:
-        fh.write(json.dumps({"stage": stage, **fields}, sort_keys=True) + "\n")
+    append_log(run.root / "logs" / f"{stage}.jsonl", {"stage": stage, **fields})
 
 
 # ---------------------------------------------------------------------------------------------- generate

@@ -4,8 +4,10 @@ Native (``.pt``, ``evalkit.layoutenhancer/1``): one ``torch.save`` of plain data
 config, quantisation bounds, category list, room conditioning, training metadata), read back with
 ``weights_only=True``. Reference (shared/FORMATS.md §1): a Hugging Face ``save_pretrained``
 directory (``config.json`` + ``pytorch_model.bin``, GPT-2 key names, ``Conv1D`` weights stored
-``[in, out]``), the ``*_minvalues.pkl`` / ``*_maxvalues.pkl`` pickles, and for floor-plan models
-``room_encoder.pt``. :func:`load` reads either, so users point evalkit at what they have.
+``[in, out]``) with the weights in ``model.safetensors`` (what ``save_pretrained`` writes since
+transformers 4.35) or ``pytorch_model.bin`` (before), the ``*_minvalues.pkl`` / ``*_maxvalues.pkl``
+pickles, and for floor-plan models ``room_encoder.pt``. :func:`load` reads either, so users point
+evalkit at what they have.
 """
 
 from __future__ import annotations
@@ -72,11 +74,29 @@ def save(
     return Path(path)
 
 
-def load(path: str | Path, device: torch.device | str | None = None) -> Checkpoint:
+def load(path: str | Path, device: torch.device | str | None = None, *, min_values: str | Path | None = None,
+         max_values: str | Path | None = None, room_mode: str | None = None) -> Checkpoint:  # fmt: skip
     """A native ``.pt`` checkpoint, a reference-implementation directory, or a demo model by name
-    (``demo-full``, ``demo-baseline``, ``demo-weight-only``, ``demo-loss-only``)."""
+    (``demo-full``, ``demo-baseline``, ``demo-weight-only``, ``demo-loss-only``).
+
+    ``min_values``/``max_values`` (the reference's pickles) and ``room_mode`` (one of
+    :data:`REFERENCE_ROOM_MODES`) are for reference checkpoints, which do not record them; a
+    native checkpoint holds its bounds and records its room mode, and a different one is an error.
+    """
     p = resolve(path)
-    ckpt = import_reference(p) if p.is_dir() else _load_native(p)
+    if room_mode is not None and room_mode not in REFERENCE_ROOM_MODES:
+        raise EvalkitError(f"room_mode must be one of {', '.join(REFERENCE_ROOM_MODES)}, got {room_mode!r}")
+    if p.is_dir():
+        ckpt = import_reference(p, min_values, max_values, room_mode=room_mode or "replace_all_after")
+    else:
+        if min_values is not None or max_values is not None:
+            raise EvalkitError(f"{p}: min/max values apply to reference-implementation checkpoints; "
+                               "a native checkpoint holds its own quantisation bounds")  # fmt: skip
+        ckpt = _load_native(p)
+        cfg = ckpt.config
+        if room_mode is not None and cfg.floor_plan and REFERENCE_ROOM_MODES[room_mode] != cfg.room_mode:
+            recorded = next(k for k, v in REFERENCE_ROOM_MODES.items() if v == cfg.room_mode)
+            raise EvalkitError(f"{p}: room_mode: the checkpoint was trained with {recorded}, not {room_mode}")
     ckpt.model.to(device).eval()
     return ckpt
 
@@ -130,6 +150,11 @@ _BLOCK_KEYS = {"ln_1.weight": False, "ln_1.bias": False, "attn.c_attn.weight": T
                "mlp.c_proj.bias": False}  # fmt: skip
 # torchvision AlexNet feature indices of the convolutions -> ours (the same Sequential layout).
 _ENCODER_CONVS = (0, 3, 6, 8, 10)
+# The reference's room modes for floor-plan models (its checkpoints do not record which one trained
+# them) -> ours: the encoding replaces, or is added to, the summed embeddings of positions 1-5.
+REFERENCE_ROOM_MODES = {"replace_all_after": "replace", "add_all_after": "add"}
+# What save_pretrained writes, in the order transformers itself prefers them.
+WEIGHT_FILES = ("model.safetensors", "pytorch_model.bin")
 
 
 def _read_json(path: Path) -> dict:
@@ -157,24 +182,82 @@ def _torch_file(path: Path) -> dict[str, torch.Tensor]:
     return dict(data)
 
 
-def _pickles(directory: Path) -> tuple[Path, Path]:
-    found = []
-    for kind in ("min", "max"):
-        here = sorted(directory.glob(f"*_{kind}values*.pkl")) + sorted(directory.parent.glob(f"*_{kind}values*.pkl"))
-        if not here:
-            raise EvalkitError(f"{directory}: no *_{kind}values.pkl beside the checkpoint (the quantisation bounds)")
-        found.append(here[0])
-    return found[0], found[1]
+def _safetensors_file(path: Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        return load_file(path, device="cpu")
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise EvalkitError(f"{path}: not a readable safetensors file ({_first_line(exc)})") from None
+
+
+def _reference_weights(directory: Path) -> tuple[Path, dict[str, torch.Tensor]]:
+    """The weights of a ``save_pretrained`` directory; ``model.safetensors`` first, as transformers reads them."""
+    for name in WEIGHT_FILES:
+        path = directory / name
+        if path.exists():
+            return path, (_safetensors_file(path) if name.endswith(".safetensors") else _torch_file(path))
+    shards = sorted(directory.glob("*.index.json"))
+    if shards:
+        raise EvalkitError(f"{shards[0]}: sharded weights are not supported; save with a larger max_shard_size")
+    raise EvalkitError(f"{directory}: no {' or '.join(WEIGHT_FILES)} (the weights save_pretrained writes)")
+
+
+def value_range_places(directory: Path) -> list[tuple[str, list[Path]]]:
+    """Where the min/max pickles of a reference checkpoint may be, in the order they are tried:
+    beside it, in its parent, and where the reference keeps them — ``data/input/<set>_data/`` of
+    the checkout whose ``models/model_<name>/model_tmp<k>/`` holds the checkpoint. Each place is
+    a label and the folders it stands for."""
+    d = directory.resolve()
+    places = [(str(d), [d]), (str(d.parent), [d.parent])]
+    if len(d.parents) >= 3:
+        base = d.parents[2] / "data" / "input"
+        places.append((str(base / "<set>_data"), sorted(base.glob("*_data"))))
+    return places
+
+
+def find_value_ranges(directory: Path) -> tuple[Path, Path]:
+    """The ``<set>_minvalues<suffix>.pkl`` / ``<set>_maxvalues<suffix>.pkl`` pair of a reference checkpoint.
+
+    The first place of :func:`value_range_places` that holds a pair decides; more than one pair
+    there is ambiguous (the checkpoint does not record its data set) and an error.
+    """
+    places = value_range_places(directory)
+    for _, folders in places:
+        pairs = []
+        for folder in folders:
+            for lo in sorted(folder.glob("*_minvalues*.pkl")):
+                hi = lo.with_name(lo.name.replace("_minvalues", "_maxvalues", 1))
+                if hi.exists():
+                    pairs.append((lo, hi))
+        if len(pairs) == 1:
+            return pairs[0]
+        if pairs:
+            names = ", ".join(str(lo) for lo, _ in pairs)
+            raise EvalkitError(f"{directory}: {len(pairs)} min/max pickle pairs ({names}); choose one with "
+                               f"{_GIVE_VALUES}")  # fmt: skip
+    where = ", ".join(label for label, _ in places)
+    raise EvalkitError(f"{directory}: no *_minvalues.pkl / *_maxvalues.pkl pair (the quantisation bounds) in "
+                       f"{where}; give {_GIVE_VALUES}")  # fmt: skip
+
+
+_GIVE_VALUES = "--min-values PATH --max-values PATH (sampler options min_values, max_values)"
 
 
 def import_reference(directory: str | Path, min_values: str | Path | None = None,
-                     max_values: str | Path | None = None,
-                     room_encoder: str | Path | None = None) -> Checkpoint:  # fmt: skip
+                     max_values: str | Path | None = None, room_encoder: str | Path | None = None,
+                     room_mode: str = "replace_all_after") -> Checkpoint:  # fmt: skip
     """Build a model from a reference-implementation checkpoint directory.
 
-    The min/max pickles are looked up in the directory (or its parent) unless given;
-    ``room_encoder.pt`` in the directory makes it a floor-plan model.
+    The min/max pickles are found by :func:`find_value_ranges` unless given; ``room_encoder.pt`` in
+    the directory makes it a floor-plan model, whose encoding enters the sequence as ``room_mode``
+    says (the reference's ``replace_all_after`` or ``add_all_after``: its checkpoints do not say).
     """
+    if room_mode not in REFERENCE_ROOM_MODES:
+        raise EvalkitError(f"room_mode must be one of {', '.join(REFERENCE_ROOM_MODES)}, got {room_mode!r}")
+    if (min_values is None) != (max_values is None):
+        raise EvalkitError(f"give both min and max values or neither ({_GIVE_VALUES})")
     d = Path(directory)
     conf = _read_json(d / "config.json")
     cpath = d / "config.json"
@@ -184,6 +267,10 @@ def import_reference(directory: str | Path, min_values: str | Path | None = None
     act = conf.get("activation_function", "gelu_new")
     if act != "gelu_new":
         raise EvalkitError(f"{cpath}: activation_function: only GPT-2's gelu_new is supported, got {act!r}")
+    for key, want in (("scale_attn_weights", True), ("scale_attn_by_inverse_layer_idx", False),
+                      ("reorder_and_upcast_attn", False)):  # fmt: skip
+        if conf.get(key, want) != want:
+            raise EvalkitError(f"{cpath}: {key}: only GPT-2's default ({want}) is supported, got {conf[key]!r}")
     try:
         n_embd, n_layer, n_head = int(conf["n_embd"]), int(conf["n_layer"]), int(conf["n_head"])
         n_pos = int(conf.get("n_positions", conf.get("n_ctx")))
@@ -191,8 +278,7 @@ def import_reference(directory: str | Path, min_values: str | Path | None = None
         raise EvalkitError(f"{cpath}: missing or bad size field ({exc})") from None
     if n_pos != tk.SEQ_LEN:
         raise EvalkitError(f"{cpath}: n_positions: expected {tk.SEQ_LEN} (21 rows of 6 + stop), got {n_pos}")
-    wpath = d / "pytorch_model.bin"
-    raw = _torch_file(wpath)
+    wpath, raw = _reference_weights(d)
     # GPT2LMHeadModel prefixes "transformer."; a bare GPT2Model does not.
     pre = "transformer." if any(k.startswith("transformer.") for k in raw) else ""
 
@@ -209,6 +295,8 @@ def import_reference(directory: str | Path, min_values: str | Path | None = None
             w = take(f"h.{i}.{key}")
             state[f"h.{i}.{key}"] = w.t().contiguous() if conv else w
     head = raw.get("lm_head.weight")
+    if head is None and conf.get("tie_word_embeddings", True) is False:
+        raise EvalkitError(f"{wpath}: missing weight 'lm_head.weight' (config.json: tie_word_embeddings is false)")
     tied = head is None or torch.equal(head, state["wte.weight"])
     if not tied:
         state["lm_head.weight"] = head
@@ -227,7 +315,7 @@ def import_reference(directory: str | Path, min_values: str | Path | None = None
     cfg = ModelConfig(n_layer=n_layer, n_head=n_head, n_embd=n_embd, n_positions=n_pos,
                       dropout=float(conf.get("resid_pdrop", 0.1)), attn_dropout=float(conf.get("attn_pdrop", 0.1)),
                       layer_norm_epsilon=float(conf.get("layer_norm_epsilon", 1e-5)), tie_embeddings=tied,
-                      room_encoder="alexnet" if enc_state else "none", room_mode="replace",
+                      room_encoder="alexnet" if enc_state else "none", room_mode=REFERENCE_ROOM_MODES[room_mode],
                       room_features=features)  # fmt: skip
     model = LayoutTransformer(cfg)
     if tied:
@@ -238,11 +326,12 @@ def import_reference(directory: str | Path, min_values: str | Path | None = None
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         raise EvalkitError(f"{wpath}: weights do not fit config.json: {str(exc).splitlines()[0]}") from None
-    if min_values is None or max_values is None:
-        found = _pickles(d)
-        min_values, max_values = min_values or found[0], max_values or found[1]
+    if min_values is None:
+        min_values, max_values = find_value_ranges(d)
     bounds = tk.Bounds.from_reference_files(min_values, max_values)
-    meta = {"imported_from": str(d), "reference_config": {k: conf.get(k) for k in ("n_embd", "n_layer", "n_head")}}
+    meta = {"imported_from": str(d), "weights": wpath.name, "min_values": str(min_values),
+            "max_values": str(max_values), "room_mode": room_mode if enc_state else None,
+            "reference_config": {k: conf.get(k) for k in ("n_embd", "n_layer", "n_head")}}  # fmt: skip
     return Checkpoint(model, bounds, meta, str(d))
 
 
@@ -263,5 +352,5 @@ def _encoder_state(raw: dict[str, torch.Tensor], path: Path, n_embd: int) -> dic
             out[f"{dst}.{part}"] = raw[f"{src}.{part}"]
     if out["room_encoder.fc_room.weight"].shape[0] != 5 * n_embd:
         raise EvalkitError(f"{path}: fc_room produces {out['room_encoder.fc_room.weight'].shape[0]} values; "
-                           f"only the replace-all mode (5 x {n_embd}) is supported")  # fmt: skip
+                           f"only the *_all_after room modes (5 x {n_embd}) are supported")  # fmt: skip
     return out

@@ -35,6 +35,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--max-attempts", type=positive_int, default=20)
     s.add_argument("--batch-size", type=positive_int, default=256, help="layouts decoded side by side")
     s.add_argument("--name", help="source name written into the layouts (default: from the checkpoint)")
+    s.add_argument("--min-values", type=Path, metavar="PATH",
+                   help="a reference checkpoint's <set>_minvalues.pkl (default: found beside the checkpoint or in "
+                        "the reference's data/input/<set>_data/)")  # fmt: skip
+    s.add_argument("--max-values", type=Path, metavar="PATH", help="... and its <set>_maxvalues.pkl")
+    s.add_argument("--room-mode", choices=("replace_all_after", "add_all_after"),
+                   help="how a reference floor-plan model takes its room encoding, which its checkpoint does not "
+                        "record (default replace_all_after, the reference's default)")  # fmt: skip
     s.set_defaults(func=cmd_sample)
 
 
@@ -61,7 +68,10 @@ def cmd_sample(args: argparse.Namespace) -> int:
         raise EvalkitError(f"--top-p must be in (0, 1], got {args.top_p}")
     sampler = LayoutEnhancerSampler(checkpoint=str(args.checkpoint), top_p=args.top_p,
                                     intersection_check=args.intersection_check, max_attempts=args.max_attempts,
-                                    batch_size=args.batch_size, name=args.name)  # fmt: skip
+                                    batch_size=args.batch_size, name=args.name,
+                                    min_values=None if args.min_values is None else str(args.min_values),
+                                    max_values=None if args.max_values is None else str(args.max_values),
+                                    room_mode=args.room_mode)  # fmt: skip
     conditions = None
     if args.conditions is not None:
         layouts = read_layouts(args.conditions)  # validated before anything is written

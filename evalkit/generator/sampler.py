@@ -25,6 +25,7 @@ from evalkit.generator import checkpoint as ck
 from evalkit.generator import decode as dc
 from evalkit.generator import tokens as tk
 from evalkit.generator.model import floor_plan_masks
+from evalkit.io import append_log
 from evalkit.layout import CATEGORIES, Condition, Layout, Object
 
 
@@ -44,11 +45,20 @@ class LayoutEnhancerSampler:
     ``max_attempts`` (failures of one object before the layout restarts), ``max_restarts``;
     ``batch_size``: layouts decoded side by side; ``name``: the source name in layout ids
     (default ``layoutenhancer-<variant>`` from the checkpoint's training metadata).
+
+    For reference-implementation checkpoints, which record neither: ``min_values``/``max_values``,
+    the paths of its min/max pickles (default: found beside the checkpoint or in the reference's
+    ``data/input/<set>_data/``), and ``room_mode``, how a floor-plan model takes its room encoding
+    (``replace_all_after``, the reference's default, or ``add_all_after``).
+
+    Wall-clock times are kept out of the layouts (so one seed gives the same bytes): the last
+    :meth:`sample` call's per-layout seconds are in ``last_seconds``.
     """
 
     def __init__(self, checkpoint: str = "demo-full", top_p: float = 0.9, intersection_check: bool = True,
                  max_attempts: int = 20, attributes: str = "argmax", max_restarts: int = 5, batch_size: int = 256,
-                 threads: int | None = None, name: str | None = None):  # fmt: skip
+                 threads: int | None = None, name: str | None = None, min_values: str | None = None,
+                 max_values: str | None = None, room_mode: str | None = None):  # fmt: skip
         if not 0 < float(top_p) <= 1:
             raise EvalkitError(f"layoutenhancer: top_p must be in (0, 1], got {top_p}")
         if attributes not in ("argmax", "nucleus"):
@@ -61,19 +71,25 @@ class LayoutEnhancerSampler:
         if threads:
             torch.set_num_threads(int(threads))
         self.checkpoint_path = str(checkpoint)
-        self.ckpt = ck.load(checkpoint)
+        self.ckpt = ck.load(checkpoint, min_values=min_values, max_values=max_values, room_mode=room_mode)
         self.options = dc.DecodeOptions(top_p=float(top_p), attributes=attributes,
                                         intersection_check=bool(intersection_check), max_attempts=max_attempts,
                                         max_restarts=max_restarts, slots=batch_size)  # fmt: skip
+        # what a reference checkpoint does not record, so its layouts say how they were made
+        imported = self.ckpt.training
+        self.provenance = {k: imported[k] for k in ("min_values", "max_values") if k in imported}
+        if imported.get("room_mode"):
+            self.provenance["room_mode"] = imported["room_mode"]
         variant = self.ckpt.variant
         self.name = name or (f"layoutenhancer-{variant}" if variant else "layoutenhancer")
         self.last_stats = dc.DecodeStats()
+        self.last_seconds: list[list[float]] = []
 
     # ------------------------------------------------------------------------------------------
     def _job(self, cond: Condition, key: int) -> dc.Job:
         plan = cond.floor_plan
         cx, cy, rw, rd = tk.room_box(plan)
-        fixed = sorted(cond.fixed, key=lambda o: not o.is_opening)  # openings first, as in training
+        fixed = tk.prefix_order(cond.fixed)  # doors, then windows, then fixed furniture: as the models saw them
         if len(fixed) + 1 > tk.MAX_ROWS:
             raise EvalkitError(f"condition {cond.id!r}: {len(fixed)} fixed objects; a sequence holds at most "
                                f"{tk.MAX_ROWS - 1} objects")  # fmt: skip
@@ -110,8 +126,10 @@ class LayoutEnhancerSampler:
         self.last_stats = dc.DecodeStats()
         results = dc.decode(self.ckpt.model, self.ckpt.bounds, jobs, self.options, self.last_stats)
         out: list[list[Layout]] = [[] for _ in conditions]
+        self.last_seconds = [[] for _ in conditions]
         for (i, v), res in zip(meta, results, strict=True):
             out[i].append(self._layout(conditions[i], v, seed, res))
+            self.last_seconds[i].append(float(res.seconds))
         return out
 
     def _layout(self, cond: Condition, v: int, seed: int, res: dc.JobResult) -> Layout:
@@ -121,7 +139,7 @@ class LayoutEnhancerSampler:
         cat, q = tk.split_rows(res.tokens)
         n_fixed = 1 + len(cond.fixed)
         vals = tk.dequantize(q[n_fixed:], self.ckpt.bounds).tolist()
-        fixed = sorted(cond.fixed, key=lambda o: not o.is_opening)
+        fixed = tk.prefix_order(cond.fixed)
         made = [Object(CATEGORIES[c], v_[1] + cx, v_[2] + cy, v_[3], v_[4], v_[0])
                 for c, v_ in zip(cat[n_fixed:].tolist(), vals, strict=True)]  # fmt: skip
         return Layout(layout_id(cond.id, self.name, v), cond.room_type, cond.floor_plan, tuple(fixed) + tuple(made),
@@ -130,8 +148,8 @@ class LayoutEnhancerSampler:
     def _meta(self, fp_id: str, v: int, seed: int, res: dc.JobResult) -> dict:
         return {"source": self.name, "floor_plan_id": fp_id, "variation": v, "seed": seed,
                 "attempts": res.attempts, "rejected": res.rejected, "gave_up": res.gave_up,
-                "intersection_check": self.options.intersection_check, "time_s": round(float(res.seconds), 4),
-                "checkpoint": self.checkpoint_path}  # fmt: skip
+                "intersection_check": self.options.intersection_check, "checkpoint": self.checkpoint_path,
+                **self.provenance}  # fmt: skip
 
     def sample_unconditional(self, n: int, *, seed: int, room_type: str = "bedroom") -> list[Layout]:
         """``n`` layouts with the room, doors, windows and furniture all generated."""
@@ -141,6 +159,7 @@ class LayoutEnhancerSampler:
                        fixed_openings=False) for v in range(n)]  # fmt: skip
         self.last_stats = dc.DecodeStats()
         results = dc.decode(self.ckpt.model, self.ckpt.bounds, jobs, self.options, self.last_stats)
+        self.last_seconds = [[float(res.seconds) for res in results]]
         out = []
         for v, res in enumerate(results):
             from evalkit.run import layout_id
@@ -158,20 +177,34 @@ def sample_to_folder(sampler: LayoutEnhancerSampler, conditions: Sequence[Condit
 
     Files are written atomically as their chunk finishes; a condition whose file already holds its
     ``n`` layouts is skipped, so a killed run resumes (and, the seed being the same, gives the same
-    files). Returns a one-paragraph summary.
+    files). Timings go to ``<out>/logs/sample.jsonl``, not into the layouts, so the same seed gives
+    the same bytes. Returns a one-paragraph summary.
     """
     from evalkit.layout import read_layouts, write_layouts
     from evalkit.run import safe_name
 
     out = Path(out)
+    log = out / "logs" / "sample.jsonl"
     t0 = time.perf_counter()
+
+    def logged(name: str, fp_id: str, lays: list[Layout], seconds: list[float]) -> None:
+        write_layouts(out / name, lays)
+        append_log(log, {"stage": "sample", "source": sampler.name, "floor_plan_id": fp_id, "seed": seed,
+                         "layouts": len(lays), "time_s": [round(t, 4) for t in seconds]})  # fmt: skip
+
+    def finish(made: list[Layout], skipped: int) -> str:
+        seconds = time.perf_counter() - t0
+        append_log(log, {"stage": "sample", "source": sampler.name, "layouts": len(made), "skipped": skipped,
+                         "seconds": round(seconds, 3)})  # fmt: skip
+        return _summary(sampler, made, seconds, out, skipped)
+
     if conditions is None:
         layouts = sampler.sample_unconditional(n, seed=seed)
-        write_layouts(out / "unconditional.jsonl", layouts)
-        return _summary(sampler, layouts, time.perf_counter() - t0, out, 0)
+        logged("unconditional.jsonl", "unconditional", layouts, sampler.last_seconds[0])
+        return finish(layouts, 0)
     todo, skipped = [], 0
     want = {"source": sampler.name, "seed": seed, "intersection_check": sampler.options.intersection_check,
-            "checkpoint": sampler.checkpoint_path}  # fmt: skip
+            "checkpoint": sampler.checkpoint_path, **sampler.provenance}  # fmt: skip
     for cond in conditions:
         path = out / f"{safe_name(cond.id)}.jsonl"
         if path.exists():
@@ -188,10 +221,11 @@ def sample_to_folder(sampler: LayoutEnhancerSampler, conditions: Sequence[Condit
     made: list[Layout] = []
     for s in range(0, len(todo), per_chunk):
         chunk = todo[s : s + per_chunk]
-        for cond, lays in zip(chunk, sampler.sample(chunk, n, seed=seed), strict=True):
-            write_layouts(out / f"{safe_name(cond.id)}.jsonl", lays)
+        results = sampler.sample(chunk, n, seed=seed)
+        for cond, lays, secs in zip(chunk, results, sampler.last_seconds, strict=True):
+            logged(f"{safe_name(cond.id)}.jsonl", cond.id, lays, secs)
             made.extend(lays)
-    return _summary(sampler, made, time.perf_counter() - t0, out, skipped)
+    return finish(made, skipped)
 
 
 def _summary(sampler: LayoutEnhancerSampler, layouts: list[Layout], seconds: float, out: Path, skipped: int) -> str:

@@ -176,12 +176,21 @@ class Rows:
     n_fixed: int
 
 
+def prefix_order(objects: Sequence[Object]) -> list[Object]:
+    """Every door, then every window, then everything else, each group in its stored order.
+
+    The reference sorts its rows by category id and shuffles only the furniture, so its models
+    only ever saw the doors before the windows; a condition must reach them in that order.
+    """
+    rank = {DOOR: 0, WINDOW: 1}
+    return sorted(objects, key=lambda o: rank.get(o.category_id, 2))  # sorted() is stable
+
+
 def layout_rows(layout: Layout) -> Rows:
-    """Room row, then the openings in their stored order, then the furniture in its stored order."""
+    """Room row, then the doors, then the windows, then the furniture, each in its stored order."""
     cx, cy, rw, rd = room_box(layout.floor_plan)
-    openings = [o for o in layout.objects if o.category_id in (DOOR, WINDOW)]
-    furniture = [o for o in layout.objects if o.category_id not in (DOOR, WINDOW)]
-    objs = openings + furniture
+    objs = prefix_order(layout.objects)
+    openings = [o for o in objs if o.category_id in (DOOR, WINDOW)]
     if len(objs) + 1 > MAX_ROWS:
         raise EvalkitError(f"layout {layout.id!r} has {len(objs)} objects; sequences hold at most {MAX_ROWS - 1}")
     cat = np.array([0] + [o.category_id for o in objs], dtype=np.int64)

@@ -5,6 +5,7 @@ sampling, registration, and ``evalkit sample`` with resume and one-line errors."
 from __future__ import annotations
 
 import json
+import math
 
 import pytest
 import torch
@@ -17,7 +18,7 @@ from evalkit.generator import checkpoint as ck
 from evalkit.generator import tokens as tk
 from evalkit.generator.model import LayoutTransformer, preset
 from evalkit.generator.sampler import LayoutEnhancerSampler
-from evalkit.layout import read_layouts, to_batch, write_layouts
+from evalkit.layout import Condition, FloorPlan, Object, read_layouts, to_batch, write_layouts
 from evalkit.run import layout_id
 
 
@@ -63,11 +64,12 @@ def test_layouts_keep_their_condition_and_pass_the_intersection_rule(ckpts, cond
                 "seed": 7,
                 "intersection_check": True,
             }
-            assert lay.meta["attempts"] >= 1 and lay.meta["time_s"] >= 0
+            assert lay.meta["attempts"] >= 1 and "time_s" not in lay.meta  # wall-clock time goes to logs
     flat = [lay for lays in out for lay in lays]
     rep = collisions.check(to_batch(flat))
     assert int(rep.colliding().sum()) == 0 and float(rep.min_inside.min()) >= collisions.MIN_INSIDE
     assert s.last_stats.rejected > 0  # the random model needed the check
+    assert [len(t) for t in s.last_seconds] == [3] * len(conditions) and min(map(min, s.last_seconds)) > 0
     json.loads(flat[0].dumps())  # meta is plain JSON
 
 
@@ -79,6 +81,46 @@ def test_the_same_seed_gives_the_same_layouts_whatever_the_batch(ckpts, conditio
     assert [x.objects for lays in part for x in lays] == [x.objects for lays in full[3:5] for x in lays]
     other = a.sample(conditions[3:5], 4, seed=12)
     assert [x.objects for lays in other for x in lays] != [x.objects for lays in full[3:5] for x in lays]
+
+
+@pytest.mark.parametrize("kind", ["tokens", "floor_plan"])
+def test_a_condition_reaches_the_model_as_room_doors_windows_whatever_its_stored_order(ckpts, kind):
+    """The reference's models only saw every door before every window: a condition that stores a
+    window first is fed (and answered) exactly as the same condition stored doors first."""
+    plan = FloorPlan.rectangle(4.0, 3.5, cx=0.5, cy=-0.2)
+    w1, d1 = Object("window", 2.5, 0.0, 1.2, 0.1, math.pi / 2), Object("door", 0.0, -1.95, 0.9, 0.1, 0.0)
+    w2, d2 = Object("window", -1.5, 0.4, 0.8, 0.1, -math.pi / 2), Object("door", 1.2, 1.55, 0.8, 0.1, math.pi)
+    stored = Condition("room-a", "bedroom", plan, (w1, d1, w2, d2))
+    sorted_ = Condition("room-a", "bedroom", plan, (d1, d2, w1, w2))
+    s = LayoutEnhancerSampler(str(ckpts[kind]), max_attempts=2, max_restarts=1, batch_size=8)
+    prefix = s._job(stored, 0).prefix
+    assert prefix.view(-1, tk.ROW)[:, 0].tolist() == [0, 1, 1, 2, 2]
+    assert torch.equal(prefix, s._job(sorted_, 0).prefix)
+    want = tk.encode_rows(torch.tensor([0, 1, 1, 2, 2]), torch.tensor(
+        [[0.0, 0.0, 0.0, 4.0, 3.5]] + [[o.theta, o.x - 0.5, o.y + 0.2, o.w, o.d] for o in (d1, d2, w1, w2)],
+        dtype=torch.float64), s.ckpt.bounds)[:-1]  # fmt: skip
+    assert torch.equal(prefix, want)
+    a, b = s.sample([stored], 2, seed=2)[0], s.sample([sorted_], 2, seed=2)[0]
+    assert [x.objects for x in a] == [x.objects for x in b]
+    assert all(set(x.objects[:4]) == {w1, d1, w2, d2} for x in a)  # every fixed object, unchanged
+
+
+def test_evalkit_sample_twice_with_one_seed_gives_identical_bytes(ckpts, tmp_path):
+    val = tmp_path / "val.jsonl"
+    write_layouts(val, synthetic.generate("bedroom", 2, split="val", seed=0))
+    for kind in ("tokens", "floor_plan"):
+        outs = [tmp_path / f"{kind}-{i}" for i in range(2)]
+        for out in outs:
+            assert main(["sample", "--checkpoint", str(ckpts[kind]), "--conditions", str(val), "--n", "3",
+                         "--seed", "9", "--out", str(out), "--max-attempts", "2"]) == 0  # fmt: skip
+        files = sorted(p.name for p in outs[0].glob("*.jsonl"))
+        assert len(files) == 2 and files == sorted(p.name for p in outs[1].glob("*.jsonl"))
+        for name in files:
+            assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes()
+        log = [json.loads(line) for line in (outs[0] / "logs" / "sample.jsonl").read_text().splitlines()]
+        per_file = [r for r in log if "floor_plan_id" in r]
+        assert sorted(r["floor_plan_id"] for r in per_file) == [f.removesuffix(".jsonl") for f in files]
+        assert all(len(r["time_s"]) == 3 for r in per_file) and log[-1]["layouts"] == 6
 
 
 def test_without_the_check_nothing_is_rejected(ckpts, conditions):

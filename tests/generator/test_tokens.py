@@ -83,7 +83,9 @@ def test_position_and_index_ids_follow_the_reference():
     assert tk.index_ids(toks).tolist() == [[0, 1, 2, 3, 4, 5, 0, 1, 2, 3, 4, 5, 126, 126]]
 
 
-def test_rows_put_the_room_first_then_openings():
+def test_rows_put_the_room_first_then_doors_then_windows():
+    # stored window first: the reference's rows are sorted by category (door 1, window 2), so its
+    # models only saw doors before windows; within a category the stored order stays
     lay = Layout(
         "r",
         "bedroom",
@@ -92,13 +94,16 @@ def test_rows_put_the_room_first_then_openings():
             Object("bed", 1.0, 2.5, 1.6, 2.0, 0.0),
             Object("window", 3.0, 2.0, 1.0, 0.1, math.pi / 2),
             Object("door", 1.0, 0.5, 0.9, 0.1, 0.0),
+            Object("window", -1.0, 2.0, 1.2, 0.1, -math.pi / 2),
+            Object("door", 2.0, 0.5, 0.8, 0.1, 0.0),
         ),
     )
     rows = tk.layout_rows(lay)
-    assert [CATEGORIES[c] for c in rows.category] == ["room", "window", "door", "bed"]
-    assert rows.n_fixed == 3
+    assert [CATEGORIES[c] for c in rows.category] == ["room", "door", "door", "window", "window", "bed"]
+    assert rows.n_fixed == 5
     assert rows.values[0].tolist() == [0.0, 0.0, 0.0, 4.0, 3.0]
-    assert rows.values[3].tolist() == pytest.approx([0.0, 0.0, 0.5, 1.6, 2.0])  # centred at the room
+    assert [v[3] for v in rows.values[1:5].tolist()] == pytest.approx([0.9, 0.8, 1.0, 1.2])  # stable in a category
+    assert rows.values[5].tolist() == pytest.approx([0.0, 0.0, 0.5, 1.6, 2.0])  # centred at the room
 
 
 def _rows_layout(rows: tk.Rows) -> Layout:
