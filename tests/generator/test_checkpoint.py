@@ -10,10 +10,12 @@ from __future__ import annotations
 import json
 import math
 import pickle
+from pathlib import Path
 
 import pytest
 import torch
 import torch.nn.functional as F
+from safetensors.torch import save_file
 
 from evalkit.errors import EvalkitError
 from evalkit.generator import checkpoint as ck
@@ -71,10 +73,13 @@ def _encoder_state(gen: torch.Generator) -> dict[str, torch.Tensor]:
     return sd
 
 
-def _write_reference(tmp_path, with_encoder: bool = False):
+def _write_reference(tmp_path, with_encoder: bool = False, weights: str = "bin", pickles: str = "parent"):
+    """``weights``: ``bin`` (torch.save, every key) or ``safetensors`` (as save_pretrained writes it:
+    no tied lm_head, no mask buffers); ``pickles``: ``parent``, ``beside``, ``reference``
+    (``<root>/data/input/<set>_data/`` for a checkpoint in ``<root>/models/model_x/model_tmp9/``) or ``none``."""
     gen = torch.Generator().manual_seed(0)
-    d = tmp_path / "model_tmp9"
-    d.mkdir()
+    d = tmp_path / "model_tmp9" if pickles != "reference" else tmp_path / "models" / "model_bed_full" / "model_tmp9"
+    d.mkdir(parents=True)
     sd = _gpt2_state(gen)
     config = {
         "activation_function": "gelu_new",
@@ -104,12 +109,20 @@ def _write_reference(tmp_path, with_encoder: bool = False):
         "vocab_size": 257,
     }
     (d / "config.json").write_text(json.dumps(config, indent=2))
-    torch.save(sd, d / "pytorch_model.bin")
+    if weights == "bin":
+        torch.save(sd, d / "pytorch_model.bin")
+    else:
+        keep = {k: v.contiguous() for k, v in sd.items()
+                if k != "lm_head.weight" and not k.endswith((".attn.bias", ".attn.masked_bias"))}  # fmt: skip
+        save_file(keep, d / "model.safetensors", metadata={"format": "pt"})
     lo = torch.tensor([0.0, -3.1, -2.9, 0.1, 0.05, tk.THETA_MIN])
     hi = torch.tensor([30.0, 3.1, 2.9, 6.2, 5.8, math.pi])
-    for name, row in (("min", lo), ("max", hi)):
-        with open(tmp_path / f"3dfront_bedrooms_{name}values.pkl", "wb") as fh:
-            pickle.dump({i: row.clone() for i in range(31)}, fh)
+    where = {"parent": tmp_path, "beside": d, "reference": tmp_path / "data" / "input" / "3dfront_bedrooms_data"}
+    if pickles in where:
+        where[pickles].mkdir(parents=True, exist_ok=True)
+        for name, row in (("min", lo), ("max", hi)):
+            with open(where[pickles] / f"3dfront_bedrooms_{name}values.pkl", "wb") as fh:
+                pickle.dump({i: torch.cat([torch.tensor([float(i)]), row[1:]]) for i in range(31)}, fh)
     enc = None
     if with_encoder:
         enc = _encoder_state(gen)
@@ -129,14 +142,14 @@ def _ln(x, sd, p):
     return F.layer_norm(x, x.shape[-1:], sd[p + ".weight"], sd[p + ".bias"], 1e-5)
 
 
-def reference_logits(sd, ids, room=None):
+def reference_logits(sd, ids, room=None, mode="replace_all_after"):
     B, T = ids.shape
     pos = torch.arange(T).expand(B, T)
     idx = torch.where(ids == 256, torch.full_like(ids, 126), pos % 6)
     h = sd["transformer.wte.weight"][ids] + sd["transformer.wpe.weight"][pos] + sd["transformer.wie.weight"][idx]
-    if room is not None:  # replace_all_after: the summed embeddings of positions 1-5 are replaced
+    if room is not None:  # the summed embeddings of positions 1-5 are replaced by, or have added, the room encoding
         h = h.clone()
-        h[:, 1:6] = room
+        h[:, 1:6] = room if mode == "replace_all_after" else h[:, 1:6] + room
     hd = N_EMBD // N_HEAD
     causal = torch.tril(torch.ones(T, T, dtype=torch.bool))
     for i in range(N_LAYER):
@@ -190,10 +203,13 @@ def test_reference_checkpoint_import_gives_identical_logits(tmp_path):
     assert ckpt.bounds.lo == pytest.approx((-3.1, -2.9, 0.1, 0.05)) and ckpt.bounds.hi[2] == pytest.approx(6.2)
 
 
-def test_reference_floor_plan_checkpoint_imports_its_room_encoder(tmp_path):
+@pytest.mark.parametrize("mode", [None, "replace_all_after", "add_all_after"])
+def test_reference_floor_plan_checkpoint_imports_its_room_encoder(tmp_path, mode):
     d, sd, enc = _write_reference(tmp_path, with_encoder=True)
-    ckpt = ck.load(d)
-    assert ckpt.room_conditioning == "floor_plan" and ckpt.model.cfg.room_mode == "replace"
+    ckpt = ck.load(d, room_mode=mode)
+    mode = mode or "replace_all_after"  # the reference's default
+    assert ckpt.room_conditioning == "floor_plan" and ckpt.model.cfg.room_mode == mode.split("_")[0]
+    assert ckpt.training["room_mode"] == mode
     square = torch.tensor([[-2.0, -1.5], [2.0, -1.5], [2.0, 1.5], [-2.0, 1.5]], dtype=torch.float64)
     ell = torch.tensor(
         [[-2.0, -2.0], [2.0, -2.0], [2.0, 0.0], [0.0, 0.0], [0.0, 2.0], [-2.0, 2.0]], dtype=torch.float64
@@ -202,8 +218,80 @@ def test_reference_floor_plan_checkpoint_imports_its_room_encoder(tmp_path):
     ids = _ids()
     with torch.no_grad():
         ours = ckpt.model(ids, room_masks=masks)
-        ref = reference_logits(sd, ids, reference_room(enc, masks))
+        room = reference_room(enc, masks)
+        ref = reference_logits(sd, ids, room, mode)
+        other = reference_logits(sd, ids, room, "add_all_after" if mode == "replace_all_after" else "replace_all_after")
     assert torch.allclose(ours, ref, atol=1e-4)
+    assert (ours - other).abs().max() > 0.1  # the two modes give different models: the check can fail
+
+
+def test_model_safetensors_and_pytorch_model_bin_give_identical_logits(tmp_path):
+    d_bin, sd, _ = _write_reference(tmp_path / "a", weights="bin")
+    d_st, _, _ = _write_reference(tmp_path / "b", weights="safetensors")
+    a, b = ck.load(d_bin), ck.load(d_st)
+    assert (a.training["weights"], b.training["weights"]) == ("pytorch_model.bin", "model.safetensors")
+    assert b.model.cfg.tie_embeddings  # save_pretrained leaves the tied lm_head out
+    ids = _ids()
+    with torch.no_grad():
+        la, lb = a.model(ids), b.model(ids)
+        assert torch.equal(la, lb) and torch.allclose(lb, reference_logits(sd, ids), atol=1e-5)
+        # float64, against the independent forward pass in float64
+        sd64 = {k: v.double() if v.is_floating_point() else v for k, v in sd.items()}
+        assert (b.model.double()(ids) - reference_logits(sd64, ids)).abs().max() < 1e-11
+
+
+@pytest.mark.parametrize("pickles", ["parent", "beside", "reference"])
+def test_value_ranges_are_found_beside_the_checkpoint_or_where_the_reference_keeps_them(tmp_path, pickles):
+    d, _, _ = _write_reference(tmp_path, weights="safetensors", pickles=pickles)
+    ckpt = ck.load(d)
+    found = Path(ckpt.training["min_values"])
+    assert found.name == "3dfront_bedrooms_minvalues.pkl" and Path(ckpt.training["max_values"]).name == (
+        "3dfront_bedrooms_maxvalues.pkl")  # fmt: skip
+    expected = {"parent": tmp_path, "beside": d, "reference": tmp_path / "data" / "input" / "3dfront_bedrooms_data"}
+    assert found.parent == expected[pickles].resolve()
+    assert ckpt.bounds.lo == pytest.approx((-3.1, -2.9, 0.1, 0.05)) and ckpt.bounds.hi == pytest.approx(
+        (3.1, 2.9, 6.2, 5.8))  # fmt: skip
+
+
+def test_value_ranges_given_explicitly_win_and_missing_or_ambiguous_ones_are_one_line_errors(tmp_path):
+    d, _, _ = _write_reference(tmp_path, weights="safetensors", pickles="none")
+    with pytest.raises(EvalkitError, match="no \\*_minvalues.pkl / \\*_maxvalues.pkl pair") as err:
+        ck.load(d)
+    msg = str(err.value)
+    assert "\n" not in msg and "--min-values PATH --max-values PATH" in msg and "data/input/<set>_data" in msg
+    other = tmp_path / "elsewhere"
+    other.mkdir()
+    for name, row in (("min", [0, -1.0, -1.0, 0.1, 0.1, 0]), ("max", [0, 1.0, 1.0, 2.0, 2.0, 3])):
+        with open(other / f"x_{name}values.pkl", "wb") as fh:
+            pickle.dump({0: torch.tensor(row)}, fh)
+    ckpt = ck.load(d, min_values=other / "x_minvalues.pkl", max_values=other / "x_maxvalues.pkl")
+    assert ckpt.bounds.lo == pytest.approx((-1.0, -1.0, 0.1, 0.1))
+    with pytest.raises(EvalkitError, match="give both min and max values"):
+        ck.load(d, min_values=other / "x_minvalues.pkl")
+    # two data sets in the reference's place: the checkpoint does not say which
+    root = tmp_path / "checkout"
+    d2, _, _ = _write_reference(root, weights="safetensors", pickles="reference")
+    sets = root / "data" / "input"
+    (sets / "3dfront_livingrooms_data").mkdir()
+    for kind in ("min", "max"):
+        (sets / "3dfront_livingrooms_data" / f"3dfront_livingrooms_{kind}values.pkl").write_bytes(
+            (sets / "3dfront_bedrooms_data" / f"3dfront_bedrooms_{kind}values.pkl").read_bytes())  # fmt: skip
+    with pytest.raises(EvalkitError, match="2 min/max pickle pairs .*choose one with --min-values") as err:
+        ck.load(d2)
+    assert "\n" not in str(err.value)
+
+
+def test_room_mode_and_value_ranges_are_checked_against_a_native_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    m = LayoutTransformer(preset("tiny", room_encoder="small", mask_size=32, room_mode="add")).eval()
+    path = ck.save(tmp_path / "m.pt", m, tk.Bounds((-3.0, -3.0, 0.1, 0.1), (3.0, 3.0, 6.0, 6.0)))
+    assert ck.load(path, room_mode="add_all_after").config.room_mode == "add"
+    with pytest.raises(EvalkitError, match="trained with add_all_after, not replace_all_after"):
+        ck.load(path, room_mode="replace_all_after")
+    with pytest.raises(EvalkitError, match="holds its own quantisation bounds"):
+        ck.load(path, min_values="a.pkl", max_values="b.pkl")
+    with pytest.raises(EvalkitError, match="room_mode must be one of replace_all_after, add_all_after"):
+        ck.load(path, room_mode="replace_angle_after")
 
 
 def test_an_untied_lm_head_is_kept(tmp_path):
@@ -225,6 +313,10 @@ def test_an_untied_lm_head_is_kept(tmp_path):
         ("shape", "weights do not fit config.json"),
         ("no_pickle", "no \\*_minvalues.pkl"),
         ("no_config", "config.json: no such file"),
+        ("no_weights", "no model.safetensors or pytorch_model.bin"),
+        ("bad_safetensors", "model.safetensors: not a readable safetensors file"),
+        ("sharded", "sharded weights are not supported"),
+        ("scaled_attn", "scale_attn_by_inverse_layer_idx: only GPT-2's default"),
     ],
 )
 def test_broken_reference_checkpoints_are_one_line_errors(tmp_path, breakage, message):
@@ -242,6 +334,16 @@ def test_broken_reference_checkpoints_are_one_line_errors(tmp_path, breakage, me
     elif breakage == "no_pickle":
         for p in tmp_path.glob("*.pkl"):
             p.unlink()
+    elif breakage in ("no_weights", "bad_safetensors", "sharded"):
+        (d / "pytorch_model.bin").unlink()
+        if breakage == "bad_safetensors":
+            (d / "model.safetensors").write_bytes(b"\x10\x00\x00\x00\x00\x00\x00\x00{not a header}")
+        elif breakage == "sharded":
+            (d / "model.safetensors.index.json").write_text('{"weight_map": {}}')
+    elif breakage == "scaled_attn":
+        conf = json.loads((d / "config.json").read_text())
+        conf["scale_attn_by_inverse_layer_idx"] = True
+        (d / "config.json").write_text(json.dumps(conf))
     else:
         (d / "config.json").unlink()
     with pytest.raises(EvalkitError, match=message) as err:
