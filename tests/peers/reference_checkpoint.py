@@ -7,6 +7,7 @@ implementation (its ``src/modeling_gpt2_custom.py``); evalkit itself is not impo
     python tests/peers/reference_checkpoint.py save --reference CHECKOUT --out ROOT [--n-layer 12 ...]
     python tests/peers/reference_checkpoint.py convert --reference CHECKOUT --checkpoint DIR --out DIR2 --format bin
     python tests/peers/reference_checkpoint.py logits --reference CHECKOUT --checkpoint DIR --out FILE.pt
+    python tests/peers/reference_checkpoint.py room --reference CHECKOUT --checkpoint DIR --out FILE.pt
 
 ``save`` builds the authors' ``GPT2LMHeadModelCustom`` from their ``GPT2Config`` call, gives every
 weight random values, writes it with ``save_pretrained`` into the reference's own layout
@@ -16,7 +17,9 @@ weight random values, writes it with ``save_pretrained`` into the reference's ow
 saves it again (``--format bin`` gives ``pytorch_model.bin``). ``logits`` loads a checkpoint with
 ``from_pretrained`` and records the authors' forward pass on fixed token ids — index ids as their
 dataset builds them (``t mod 6``, 126 for stop/pad) — plain, and with a room encoding under
-``replace_all_after`` and ``add_all_after``; in float32 and float64.
+``replace_all_after`` and ``add_all_after``; in float32 and float64. ``room`` adds the authors'
+``RoomEncoder`` (its AlexNet needs torchvision) as ``room_encoder.pt`` and records its encodings of
+two floor-plan masks and the logits they give under both room modes.
 
 The authors' forward pass runs under transformers up to 4.47 (later releases no longer export
 ``GPT2Block`` through the star import it relies on, and 5.x dropped ``get_head_mask``).
@@ -131,6 +134,37 @@ def cmd_logits(args: argparse.Namespace) -> None:
     print(f"recorded the reference's logits for {args.checkpoint} with transformers {transformers.__version__}")
 
 
+def cmd_room(args: argparse.Namespace) -> None:
+    import transformers
+
+    cls = reference_model_class(args.reference)
+    from src.network import RoomEncoder  # needs torchvision
+
+    model = cls.from_pretrained(args.checkpoint).eval()
+    C = model.config.n_embd
+    torch.manual_seed(args.seed)
+    # as its training builds it for the *_all_* room modes, and saves it beside the checkpoint
+    encoder = RoomEncoder(freeze_bn=False, input_channels=3, feature_size=64, res=5 * C).eval()
+    torch.save(encoder.state_dict(), args.checkpoint / "room_encoder.pt")
+    masks = torch.zeros(2, 1, 256, 256)
+    masks[0, :, 60:200, 40:220] = 1  # a rectangle
+    masks[1, :, 30:220, 30:130] = 1  # an L
+    masks[1, :, 30:120, 130:220] = 1
+    posmap = torch.stack([torch.linspace(0.0, 1.0, 256).view(256, 1).expand(-1, 256),
+                          torch.linspace(0.0, 1.0, 256).view(1, 256).expand(256, -1)], dim=0)  # fmt: skip
+    inputs = torch.cat([masks, posmap.view(2, 256, 256).repeat([masks.size(0), 1, 1, 1])], dim=1)
+    ids = fixed_ids()
+    pos = torch.arange(SEQ_LEN).expand_as(ids)
+    out: dict = {"ids": ids, "inputs": inputs, "transformers": transformers.__version__, "logits": {}}
+    with torch.no_grad():
+        out["room"] = encoder(inputs).view(-1, 5, C)
+        for mode in ("replace_all_after", "add_all_after"):
+            out["logits"][mode] = model(ids, position_ids=pos, index_ids=index_ids(ids),
+                                        room_encodings=out["room"].clone(), room_mode=mode).logits  # fmt: skip
+    torch.save(out, args.out)
+    print(f"saved the reference's RoomEncoder beside {args.checkpoint} and recorded its logits")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(required=True)
@@ -158,7 +192,12 @@ def main() -> None:
     lg.add_argument("--keep", type=int, default=0,
                     help="shrink for a fixture: one sequence; room-mode and float64 logits of this many positions")
     lg.set_defaults(func=cmd_logits)
-    for q in (s, c, lg):
+    r = sub.add_parser("room", help="add the reference's RoomEncoder (random) to a checkpoint; record its logits")
+    r.add_argument("--checkpoint", type=Path, required=True)
+    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--seed", type=int, default=0)
+    r.set_defaults(func=cmd_room)
+    for q in (s, c, lg, r):
         q.add_argument("--reference", type=Path, required=True, help="a checkout of the reference implementation")
     args = p.parse_args()
     args.func(args)

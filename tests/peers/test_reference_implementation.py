@@ -10,9 +10,10 @@ release it runs under unchanged) on fixed ids: plain, and with a room encoding u
 ``replace_all_after`` and ``add_all_after``; float32, and float64 for the first 48 positions.
 See ``tests/fixtures/reference/README.md`` for the commands.
 
-The last test reruns the whole chain at the published model's size when the authors' code and a
-Python with transformers are at hand (``EVALKIT_REFERENCE_CHECKOUT``, ``EVALKIT_REFERENCE_PYTHON``
-and optionally ``EVALKIT_REFERENCE_SAVE_PYTHON`` for a newer transformers to save with).
+The last two tests rerun the whole chain at the published model's size when the authors' code and a
+Python with transformers are at hand (``EVALKIT_REFERENCE_CHECKOUT``, ``EVALKIT_REFERENCE_PYTHON``,
+optionally ``EVALKIT_REFERENCE_SAVE_PYTHON`` for a newer transformers to save with, and
+``EVALKIT_REFERENCE_VISION_PYTHON``, one with torchvision, for the authors' ``RoomEncoder``).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from evalkit.cli import main
 from evalkit.datasets import synthetic
 from evalkit.errors import EvalkitError
 from evalkit.generator import checkpoint as ck
-from evalkit.generator.model import LayoutTransformer
+from evalkit.generator.model import LayoutTransformer, floor_plan_masks
 from evalkit.layout import read_layouts, write_layouts
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "reference"
@@ -127,6 +128,7 @@ def test_evalkit_sample_samples_from_the_authors_checkpoint(tmp_path, capsys):
 CHECKOUT = os.environ.get("EVALKIT_REFERENCE_CHECKOUT")
 PYTHON = os.environ.get("EVALKIT_REFERENCE_PYTHON")
 SAVE_PYTHON = os.environ.get("EVALKIT_REFERENCE_SAVE_PYTHON") or PYTHON
+VISION_PYTHON = os.environ.get("EVALKIT_REFERENCE_VISION_PYTHON")  # one whose torchvision imports too
 
 
 def _run(python: str, *args: str) -> None:
@@ -169,3 +171,31 @@ def test_the_published_size_saved_by_the_authors_code_imports_and_samples(tmp_pa
     assert main(["sample", "--checkpoint", str(d), "--conditions", str(val), "--n", "2", "--seed", "0",
                  "--max-attempts", "2", "--out", str(tmp_path / "out")]) == 0  # fmt: skip
     assert sum(len(read_layouts(p)) for p in (tmp_path / "out").glob("*.jsonl")) == 4
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (CHECKOUT and PYTHON and VISION_PYTHON), reason="the authors' RoomEncoder needs torchvision: "
+                    "set EVALKIT_REFERENCE_CHECKOUT, EVALKIT_REFERENCE_PYTHON and EVALKIT_REFERENCE_VISION_PYTHON "
+                    "(a Python with torch, torchvision and transformers <= 4.47)")  # fmt: skip
+def test_the_authors_room_encoder_imports_with_its_encodings_and_logits(tmp_path):
+    root = tmp_path / "checkout"
+    _run(SAVE_PYTHON, "save", "--out", str(root), "--name", "bed_plan", "--n-layer", "12", "--n-embd", "256",
+         "--n-head", "8", "--scale", "0.05")  # fmt: skip
+    d = root / "models" / "model_bed_plan" / "model_tmp0"
+    _run(VISION_PYTHON, "room", "--checkpoint", str(d), "--out", str(tmp_path / "room.pt"))
+    ref = torch.load(tmp_path / "room.pt", weights_only=True)
+    square = torch.tensor([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]], dtype=torch.float64)
+    assert torch.equal(floor_plan_masks([square, square], 256)[:, 1:], ref["inputs"][:, 1:])  # its posmap
+    for mode in ("replace_all_after", "add_all_after"):
+        ckpt = ck.load(d, room_mode=mode)
+        with torch.no_grad():
+            enc = _max_diff(ckpt.model.encode_room(ref["inputs"]), ref["room"])
+            diff = _max_diff(ckpt.model(ref["ids"], room_masks=ref["inputs"]), ref["logits"][mode])
+        print(f"{mode}: room encoding max |d| {enc:.2e}, max |dlogit| {diff:.2e}", file=sys.stderr)
+        assert enc < 1e-5 and diff < 1e-5
+    val = tmp_path / "val.jsonl"
+    write_layouts(val, synthetic.generate("bedroom", 1, split="val", seed=3))
+    assert main(["sample", "--checkpoint", str(d), "--conditions", str(val), "--n", "1", "--room-mode",
+                 "add_all_after", "--max-attempts", "2", "--out", str(tmp_path / "out")]) == 0  # fmt: skip
+    (lay,) = [lay for p in (tmp_path / "out").glob("*.jsonl") for lay in read_layouts(p)]
+    assert lay.meta["room_mode"] == "add_all_after"
