@@ -268,7 +268,7 @@ class AtissSampler:
                     break
                 resampled += 1
         objs, unknown = self.codec.decode(prefix, cond.floor_plan, skip=len(given)) if prefix else ([], [])
-        meta = {"source": self.name, "floor_plan_id": cond.id, "variation": v, "seed": s,
+        meta = {"source": self.name, "floor_plan_id": cond.id, "variation": v, "seed": seed, "variation_seed": s,
                 "conditioning": "doors_windows+mask" if with_openings else "mask", "resampled_openings": resampled,
                 "dropped_classes": sorted(set(unknown))}  # fmt: skip
         return Layout(layout_id(cond.id, self.name, v), cond.room_type, cond.floor_plan,

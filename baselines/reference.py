@@ -80,7 +80,7 @@ class RandomSampler:
                 if _point_in(poly, np.array([x]), np.array([y]))[0]:
                     break
             objs.append(Object(cat, float(x), float(y), w, d, _AXIS[int(rng.integers(4))], h))
-        meta = {"source": self.name, "floor_plan_id": cond.id, "variation": v, "seed": s}
+        meta = {"source": self.name, "floor_plan_id": cond.id, "variation": v, "seed": seed, "variation_seed": s}
         return Layout(layout_id(cond.id, self.name, v), cond.room_type, cond.floor_plan, tuple(objs), meta)
 
 
@@ -155,9 +155,13 @@ class RetrievalSampler:
             r = np.stack([-r[:, 1], r[:, 0]], 1)
         sx = (dv[:, 0].max() - dv[:, 0].min()) / max(r[:, 0].max() - r[:, 0].min(), 1e-6)
         sy = (dv[:, 1].max() - dv[:, 1].min()) / max(r[:, 1].max() - r[:, 1].min(), 1e-6)
-        objs = list(cond.fixed) + [Object(o.category, float(dcx + o.x * sx), float(dcy + o.y * sy), o.w, o.d,
-                                          o.theta, o.h) for o in turned]  # fmt: skip
+        moved = [Object(o.category, float(dcx + o.x * sx), float(dcy + o.y * sy), o.w, o.d, o.theta, o.h)
+                 for o in turned]  # fmt: skip
+        # stretching to the bounding box can put furniture into an L-shaped room's missing corner: it goes
+        inside = _point_in(dv, np.array([o.x for o in moved]), np.array([o.y for o in moved])) if moved else []
+        kept = [o for o, ok in zip(moved, inside, strict=True) if ok]
+        objs = list(cond.fixed) + kept
         meta = {"source": self.name, "floor_plan_id": cond.id, "variation": v, "seed": seed,
-                "retrieved": src.id, "turns": k}  # fmt: skip
+                "retrieved": src.id, "turns": k, "dropped_outside": len(moved) - len(kept)}  # fmt: skip
         return Layout(layout_id(cond.id, self.name, v), cond.room_type, cond.floor_plan, tuple(objs), meta)
 

@@ -82,6 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
 # heavy imports inside the command functions, so ``evalkit --help`` stays fast.
 COMMAND_MODULES = (
     "evalkit.stages",  # generate, filter, score RUN
+    "evalkit.samplercheck",  # sampler check
     "evalkit.generator.cli",  # train, sample
     "evalkit.render.cli",  # render
     "study.cli",  # study build/publish/collect/serve/simulate/analyze

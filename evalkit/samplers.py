@@ -13,15 +13,21 @@ from __future__ import annotations
 import hashlib
 import importlib
 import inspect
+import json
+import math
+import os
+import sys
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any, Protocol, runtime_checkable
 
 from evalkit.errors import EvalkitError
-from evalkit.layout import Condition, Layout
+from evalkit.layout import CATEGORY_ID, Condition, Layout, Object
 
 ENTRY_POINT_GROUP = "evalkit.samplers"
+# The meta keys the generate stage sets on every layout; a sampler's other meta keys stay beside them.
+IDENTITY_KEYS = ("source", "floor_plan_id", "variation", "seed")
 
 
 @runtime_checkable
@@ -72,6 +78,10 @@ def resolve(name: str) -> type:
     target = known.get(name, name)  # "package.module:Class" names a sampler class directly
     if isinstance(target, str):
         module, _, attr = target.partition(":")
+        if name not in known and os.getcwd() not in sys.path:
+            # a class named by path may live in a file of the current folder, which the `evalkit`
+            # script (unlike `python -m`) does not search; appended, so it shadows no package
+            sys.path.append(os.getcwd())
         try:
             obj = getattr(importlib.import_module(module), attr)
         except (ImportError, AttributeError) as exc:
@@ -115,6 +125,87 @@ def variation_seed(seed: int, condition_id: str, variation: int) -> int:
     return int.from_bytes(digest[:8], "little") >> 1
 
 
+def check_layout(cond: Condition, layout: Any) -> tuple[Layout | None, list[tuple[str, str]]]:
+    """What one returned layout breaks of the contract, as ``(rule, what)`` pairs, and the layout
+    with its values as plain floats (``None`` when it is no layout at all).
+
+    Rules: ``layout`` (not an :class:`~evalkit.layout.Layout`), ``room type`` and ``floor plan``
+    (not the condition's), ``categories`` (not one of :data:`~evalkit.layout.CATEGORIES`), ``finite``
+    (a value that is no finite number, or a negative size), ``fixed`` (a door or window of the
+    condition changed or missing), ``meta`` (not a JSON object).
+    """
+    if not isinstance(layout, Layout):
+        return None, [("layout", f"returned a {type(layout).__name__}, not an evalkit.layout.Layout")]
+    problems: list[tuple[str, str]] = []
+    if layout.room_type != cond.room_type:
+        problems.append(("room type", f"room_type is {layout.room_type!r}, the condition's is {cond.room_type!r}"))
+    if layout.floor_plan != cond.floor_plan:
+        problems.append(("floor plan", "floor_plan is not the condition's (use cond.floor_plan)"))
+    objects = []
+    for i, o in enumerate(layout.objects):
+        if not isinstance(o, Object):
+            problems.append(("layout", f"objects[{i}] is a {type(o).__name__}, not an evalkit.layout.Object"))
+            continue
+        if o.category not in CATEGORY_ID or o.category == "room":
+            problems.append(("categories", f"objects[{i}].category: unknown category {o.category!r}"))
+        values: dict[str, float | None] = {}
+        for key in ("x", "y", "w", "d", "theta", "h"):
+            raw = getattr(o, key)
+            if key == "h" and raw is None:
+                values[key] = None
+                continue
+            try:
+                value = float(raw) if not isinstance(raw, (bool, str)) else math.nan
+            except (TypeError, ValueError):
+                value = math.nan
+            if not math.isfinite(value):
+                problems.append(("finite", f"objects[{i}].{key} is {raw!r}, not a finite number"))
+            elif key in ("w", "d", "h") and value < 0:
+                problems.append(("finite", f"objects[{i}].{key} is {value:g}, a size must be >= 0"))
+            values[key] = value
+        objects.append(Object(o.category, **values))
+    missing = [o for o in cond.fixed if o not in layout.objects]
+    if missing:
+        o = missing[0]
+        problems.append(("fixed", f"the condition's {o.category} at ({o.x:.3f}, {o.y:.3f}) is changed or missing; "
+                                  "keep cond.fixed unchanged among the objects"))  # fmt: skip
+    meta = layout.meta
+    try:
+        if not isinstance(meta, Mapping):
+            raise TypeError(f"it is a {type(meta).__name__}")
+        json.dumps(dict(meta), allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        problems.append(("meta", f"meta must be a JSON object of plain values ({exc})"))
+    return layout.with_objects(objects), problems
+
+
+def stamp(cond: Condition, layouts: Sequence[Any], *, source: str, seed: int, sampler: str = "") -> list[Layout]:
+    """The layouts a sampler returned for ``cond``, checked and given the run's identity: id
+    ``<floor plan>/<source>/<variation>``, the condition's room type and floor plan, and
+    :data:`IDENTITY_KEYS` in meta (the sampler's own keys kept after them). The first broken rule
+    raises one line naming the source, the floor plan and the variation."""
+    from evalkit.run import layout_id
+
+    named = f"source {source!r}" + (f" (sampler {sampler!r})" if sampler and sampler != source else "")
+    seen: dict[str, int] = {}
+    out = []
+    for v, lay in enumerate(layouts):
+        where = f"{named}, floor plan {cond.id!r}, variation {v}"
+        clean, problems = check_layout(cond, lay)
+        if problems:
+            raise EvalkitError(f"{where}: {problems[0][1]}")
+        assert clean is not None
+        if clean.id:
+            if clean.id in seen:
+                raise EvalkitError(f"{where}: id {clean.id!r} is variation {seen[clean.id]}'s too; give each layout "
+                                   "its own id or leave ids empty (generate names every layout)")  # fmt: skip
+            seen[clean.id] = v
+        meta = {"source": source, "floor_plan_id": cond.id, "variation": v, "seed": seed}
+        meta.update((k, val) for k, val in clean.meta.items() if k not in IDENTITY_KEYS)
+        out.append(Layout(layout_id(cond.id, source, v), cond.room_type, cond.floor_plan, clean.objects, meta))
+    return out
+
+
 @dataclass
 class SamplerContext:
     """What a run offers samplers built from its configuration: its data (loaded on first use)."""
@@ -155,8 +246,10 @@ class GroundTruthSampler:
             if cond.id not in self._by_id:
                 raise EvalkitError(f"ground truth has no layout for floor plan {cond.id!r}")
             lay = self._by_id[cond.id]
+            # the data set's own meta, its seed renamed so that it is not taken for the run's
+            own = {("dataset_seed" if k == "seed" else k): val for k, val in lay.meta.items()}
             out.append([lay.with_objects(lay.objects, id=layout_id(cond.id, self.name, v),
-                                         meta={**lay.meta, "source": self.name, "floor_plan_id": cond.id,
-                                               "variation": v, "dataset_id": lay.id})
+                                         meta={**own, "source": self.name, "floor_plan_id": cond.id,
+                                               "variation": v, "seed": seed, "dataset_id": lay.id})
                         for v in range(n)])  # fmt: skip
         return out

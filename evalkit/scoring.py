@@ -45,6 +45,16 @@ def write_scores(df: pd.DataFrame, path) -> None:
         df.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
 
 
+def read_scores(path) -> pd.DataFrame:
+    """A run's ``scores.csv``, every column checked: each row names its layout, source, floor plan
+    and variation; a bad cell is one line naming the file, its line and the column."""
+    from evalkit.io import read_table
+
+    kinds = {"id": "text", "source": "text", "floor_plan_id": "text", "variation": "int"}
+    kinds |= {c: "float?" for c in COLUMNS[1:8]} | {"collisions": "int", "min_inside": "float"}
+    return read_table(path, kinds, hint="written by `evalkit score RUN`")
+
+
 def summary(df: pd.DataFrame, min_inside: float = collisions.MIN_INSIDE) -> pd.DataFrame:
     """Mean with an 80 % confidence interval of the mean, and how often each measure applies."""
     out = []

@@ -111,11 +111,17 @@ def _generate_job(job: _Job) -> dict[str, Any]:
     """Worker: sample one chunk of conditions and write one file per condition."""
     from evalkit.executor import worker_state
     from evalkit.layout import write_layouts
+    from evalkit.samplers import stamp
 
     sampler = worker_state(("sampler", _spec_key(job)), lambda: _make_sampler(job))
     t0 = time.perf_counter()
     results = sampler.sample(list(job.conditions), job.variations, seed=job.seed)
     elapsed = time.perf_counter() - t0
+    try:
+        results = [list(layouts) for layouts in results]
+    except TypeError:
+        raise EvalkitError(f"source {job.source!r}: sample() must return a list of lists of layouts, "
+                           f"got {type(results).__name__}") from None  # fmt: skip
     if len(results) != len(job.conditions):
         raise EvalkitError(f"source {job.source!r} returned {len(results)} lists for {len(job.conditions)} conditions")
     timings = []
@@ -123,11 +129,9 @@ def _generate_job(job: _Job) -> dict[str, Any]:
         if len(layouts) != job.variations:
             raise EvalkitError(f"source {job.source!r} returned {len(layouts)} layouts for {cond.id!r}, "
                                f"expected {job.variations}")  # fmt: skip
+        # the stage, not the sampler, names each layout: id, source, floor plan, variation, seed
         clean = []
-        for lay in layouts:
-            missing = [o for o in cond.fixed if o not in lay.objects]
-            if missing:
-                raise EvalkitError(f"source {job.source!r} changed the fixed {missing[0].category} of {cond.id!r}")
+        for lay in stamp(cond, layouts, source=job.source, seed=job.seed, sampler=job.sampler):
             meta = dict(lay.meta)
             timings.append({k: meta.pop(k) for k in VOLATILE_META if k in meta})
             clean.append(lay.with_objects(lay.objects, meta=meta))
@@ -228,18 +232,43 @@ def _generate(cfg, executor, progress: bool) -> RunFolder:
 # ---------------------------------------------------------------------------------------------- filter
 
 
-def _read_run_layouts(run: RunFolder) -> dict[str, dict[str, list]]:
-    """source -> floor_plan_id -> layouts in variation order."""
+def read_source_file(path: str | Path, source: str) -> list:
+    """The layouts of one ``layouts/<source>/<floor plan>.jsonl``, with the identity generate gives
+    them checked (``meta.source`` is the folder's source, one ``meta.floor_plan_id`` per file,
+    ``meta.variation`` counting from 0); a file that breaks it is one line naming file, line and field."""
+    from evalkit.errors import InputError
     from evalkit.layout import read_layouts
 
+    path = Path(path)
+    layouts = read_layouts(path)
+    lines = [i for i, text in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if text.strip()]
+    hint = "; generate writes it: remove the file and rerun `evalkit generate`"
+    for k, (lay, line) in enumerate(zip(layouts, lines, strict=True)):
+        meta = lay.meta
+        if meta.get("source") != source:
+            raise InputError(path, line, "meta.source", f"expected {source!r} (the file's folder), "
+                                                        f"got {meta.get('source')!r}{hint}")  # fmt: skip
+        fp = meta.get("floor_plan_id")
+        if not isinstance(fp, str) or not fp:
+            raise InputError(path, line, "meta.floor_plan_id", f"must be a non-empty string, got {fp!r}{hint}")
+        first = layouts[0].meta["floor_plan_id"]
+        if fp != first:
+            raise InputError(path, line, "meta.floor_plan_id", f"{fp!r}, the first layout's is {first!r}{hint}")
+        if meta.get("variation") != k or isinstance(meta.get("variation"), bool):
+            raise InputError(path, line, "meta.variation", f"expected {k}, got {meta.get('variation')!r}{hint}")
+    return layouts
+
+
+def _read_run_layouts(run: RunFolder) -> dict[str, dict[str, list]]:
+    """source -> floor_plan_id -> layouts in variation order."""
     run.require(run.layouts_dir, "generate")
     out: dict[str, dict[str, list]] = {}
     for source in run.sources():
         per: dict[str, list] = {}
         for path in sorted((run.layouts_dir / source).glob("*.jsonl")):
-            lays = read_layouts(path)
+            lays = read_source_file(path, source)
             if lays:
-                per[str(lays[0].meta.get("floor_plan_id", path.stem))] = lays
+                per[lays[0].meta["floor_plan_id"]] = lays
         out[source] = per
     return out
 
@@ -330,13 +359,12 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
 
 def _score_files(paths: Sequence[str]) -> list[dict]:
     from evalkit import scoring
-    from evalkit.layout import read_layouts
 
-    layouts = [lay for p in paths for lay in read_layouts(p)]
+    layouts = [lay for p in paths for lay in read_source_file(p, Path(p).parent.name)]
     df = scoring.score_table(layouts)
-    df.insert(1, "source", [str(lay.meta.get("source", "")) for lay in layouts])
-    df.insert(2, "floor_plan_id", [str(lay.meta.get("floor_plan_id", "")) for lay in layouts])
-    df.insert(3, "variation", [int(lay.meta.get("variation", 0)) for lay in layouts])
+    df.insert(1, "source", [lay.meta["source"] for lay in layouts])
+    df.insert(2, "floor_plan_id", [lay.meta["floor_plan_id"] for lay in layouts])
+    df.insert(3, "variation", [lay.meta["variation"] for lay in layouts])
     return df.to_dict("records")
 
 

@@ -17,9 +17,10 @@ import jinja2
 import pandas as pd
 
 from evalkit import plot
-from evalkit.io import atomic_write
+from evalkit.io import atomic_write, read_table
 from evalkit.layout import read_layouts
 from evalkit.run import GROUND_TRUTH, RunFolder, choose_study_sets, layout_id, safe_name
+from evalkit.stages import read_manifest
 from reports import figures, tables
 
 
@@ -49,7 +50,7 @@ def _write_table(df: pd.DataFrame, out: Path) -> None:
 def _study_sets(run: RunFolder, sets: pd.DataFrame | None, cfg: dict) -> list[str]:
     manifest = run.study_dir / "manifest.csv"
     if manifest.exists():
-        ids = pd.read_csv(manifest, keep_default_na=False)["set_id"].tolist()
+        ids = read_table(manifest, {"set_id": "text"}, hint="written by `evalkit study build`")["set_id"].tolist()
         return list(dict.fromkeys(ids))
     if sets is None:
         return []
@@ -65,10 +66,10 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     (out / "figures").mkdir(parents=True, exist_ok=True)
     (out / "tables").mkdir(parents=True, exist_ok=True)
     cfg = run.config() if run.config_path.exists() else {}
-    manifest = json.loads(run.manifest_path.read_text()) if run.manifest_path.exists() else {}
+    manifest = read_manifest(run)
 
     scores = tables.read_scores(run)
-    sets = pd.read_csv(run.sets_csv, keep_default_na=False) if run.sets_csv.exists() else None
+    sets = tables.read_sets(run)
     order = tables._order(scores["source"])
     scores_src = tables.rel(run, run.scores_csv)
     sections: list[dict] = []

@@ -12,7 +12,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from evalkit import scoring
 from evalkit.errors import EvalkitError
+from evalkit.io import read_table
 from evalkit.layout import CATEGORIES, read_layouts
 from evalkit.run import GROUND_TRUTH, RunFolder
 
@@ -67,10 +69,9 @@ def activities_by_source(scores: pd.DataFrame) -> pd.DataFrame:
 
 def sampling_check(run: RunFolder, source: str) -> str:
     """Whether a source sampled with the intersection check ("on", "off"), or "" when it has none."""
-    files = sorted((run.layouts_dir / source).glob("*.jsonl"))
-    if not files:
-        return ""
-    flag = read_layouts(files[0])[0].meta.get("intersection_check")
+    files = sorted((run.layouts_dir / str(source)).glob("*.jsonl"))
+    layouts = read_layouts(files[0]) if files else []
+    flag = layouts[0].meta.get("intersection_check") if layouts else None
     return "" if flag is None else ("on" if flag else "off")
 
 
@@ -123,11 +124,16 @@ def categories_by_source(run: RunFolder, sources: list[str]) -> tuple[pd.DataFra
 
 def read_scores(run: RunFolder) -> pd.DataFrame:
     run.require(run.scores_csv, "score")
-    df = pd.read_csv(run.scores_csv)
-    missing = {"source", "ergo", "collisions", "min_inside"} - set(df.columns)
-    if missing:
-        raise EvalkitError(f"{run.scores_csv}: missing columns {', '.join(sorted(missing))}")
-    return df
+    return scoring.read_scores(run.scores_csv)
+
+
+def read_sets(run: RunFolder) -> pd.DataFrame | None:
+    """``sets.csv`` if the run has one, every column checked."""
+    if not run.sets_csv.exists():
+        return None
+    kinds = {"set_id": "text", "floor_plan_id": "text", "variation": "int", "kept": "int", "reason": "text?",
+             "source": "text?", "pair": "text?"}  # fmt: skip
+    return read_table(run.sets_csv, kinds, hint=f"written by `evalkit filter {run.root}`")
 
 
 def read_study(run: RunFolder) -> dict | None:
@@ -135,13 +141,20 @@ def read_study(run: RunFolder) -> dict | None:
     res = run.results_dir
     if not (res / "realism.csv").exists():
         return None
-    out = {"realism": pd.read_csv(res / "realism.csv"), "summary": {}}
+    hint = "written by `evalkit study analyze`"
+    realism = {"method": "text", "realism": "float", "ci_low": "float?", "ci_high": "float?"}
+    out = {"realism": read_table(res / "realism.csv", realism, hint=hint), "summary": {}}
     if (res / "funnel.csv").exists():
-        out["funnel"] = pd.read_csv(res / "funnel.csv")
+        out["funnel"] = read_table(res / "funnel.csv", {"step": "text", "workers": "int"}, hint=hint)
     if (res / "pairwise.csv").exists():
-        out["pairwise"] = pd.read_csv(res / "pairwise.csv")
+        out["pairwise"] = read_table(res / "pairwise.csv", {"method_a": "text", "method_b": "text"}, hint=hint)
     if (res / "summary.json").exists():
-        out["summary"] = json.loads((res / "summary.json").read_text())
+        try:
+            out["summary"] = json.loads((res / "summary.json").read_text())
+        except ValueError as exc:
+            raise EvalkitError(f"{res / 'summary.json'}: not valid JSON ({exc}); {hint}") from None
+        if not isinstance(out["summary"], dict):
+            raise EvalkitError(f"{res / 'summary.json'}: expected a JSON object; {hint}")
     return out
 
 

@@ -204,7 +204,7 @@ def test_same_seed_same_layouts_and_registered(tmp_path, checkout):
     cond = Condition("r", "bedroom", FloorPlan.rectangle(4, 4), ())
     a, b = s.sample([cond], 3, seed=5), s.sample([cond], 3, seed=5)
     assert [lay.objects for lay in a[0]] == [lay.objects for lay in b[0]]
-    assert [lay.meta["seed"] for lay in a[0]] == [lay.meta["seed"] for lay in b[0]]
+    assert [lay.meta["variation_seed"] for lay in a[0]] == [lay.meta["variation_seed"] for lay in b[0]]
 
 
 def test_missing_pieces_give_one_clear_line(tmp_path, checkout):
