@@ -136,6 +136,13 @@ class FloorPlan:
             cy += (y0 + y1) * c
         return cx / (3 * a), cy / (3 * a)
 
+    def contains(self, x: float, y: float) -> bool:
+        """Whether the point ``(x, y)`` lies inside the polygon (a point on a wall may go either way)."""
+        from evalkit import geometry
+
+        point = torch.tensor([[[float(x), float(y)]]], dtype=torch.float64)
+        return bool(geometry.points_in_polygon(point, torch.tensor([self.vertices], dtype=torch.float64))[0, 0])
+
     @property
     def is_rectangle(self) -> bool:
         """Four vertices, right angles (within 1e-6 of the edge lengths)."""

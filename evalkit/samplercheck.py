@@ -8,8 +8,8 @@ with exit status 0 when every rule holds and 1 when one does not (2, as everywhe
 sampler cannot even be built). The rules:
 
 - ``runs``: ``sample()`` returns; ``count``: ``n`` layouts for each condition, in order;
-- the per-layout rules of :func:`evalkit.samplers.check_layout` (``layout``, ``room type``,
-  ``floor plan``, ``categories``, ``finite``, ``fixed``, ``meta``) and ``ids`` (no id given twice);
+- the per-layout rules of :func:`evalkit.samplers.check_layout` (``layout``, ``room_type``,
+  ``floor_plan``, ``categories``, ``finite``, ``fixed``, ``meta``) and ``ids`` (no id given twice);
 - ``inside``: every piece of furniture has its centre in the room (within 1 cm);
 - ``deterministic``: the same call with the same seed gives the same layouts;
 - ``batch``: each condition sampled alone gives the layouts it got in the batch;
@@ -31,7 +31,7 @@ from typing import Any
 from evalkit.errors import EvalkitError
 from evalkit.layout import Condition, Layout, Object
 
-LAYOUT_RULES = ("layout", "room type", "floor plan", "categories", "finite", "fixed", "meta")
+LAYOUT_RULES = ("layout", "room_type", "floor_plan", "categories", "finite", "fixed", "meta")
 RULES = ("runs", "count", *LAYOUT_RULES, "ids", "inside", "deterministic", "batch")
 INSIDE_TOLERANCE = 0.01  # metres: a centre this close to a wall counts as inside
 SHIFT = (4.0, 3.0)  # where the last room is moved: far from the origin
@@ -198,7 +198,7 @@ def run_check(sampler, conds: Sequence[Condition], n: int = 4, seed: int = 0) ->
                 tally.add("inside", where, f"objects[{outside[0]}] ({o.category}) has its centre at "
                                            f"({o.x:.3f}, {o.y:.3f}), outside the room")  # fmt: skip
     oks = {"layout": "every layout is an evalkit.layout.Layout of Objects",
-           "room type": "the condition's room type", "floor plan": "the condition's floor plan",
+           "room_type": "the condition's room type", "floor_plan": "the condition's floor plan",
            "categories": "every category is known", "finite": "every value finite, sizes >= 0",
            "fixed": "the doors and windows of each condition unchanged", "meta": "meta is a JSON object",
            "ids": "no id given twice", "inside": "every piece of furniture has its centre in the room"}  # fmt: skip

@@ -129,7 +129,7 @@ def check_layout(cond: Condition, layout: Any) -> tuple[Layout | None, list[tupl
     """What one returned layout breaks of the contract, as ``(rule, what)`` pairs, and the layout
     with its values as plain floats (``None`` when it is no layout at all).
 
-    Rules: ``layout`` (not an :class:`~evalkit.layout.Layout`), ``room type`` and ``floor plan``
+    Rules: ``layout`` (not an :class:`~evalkit.layout.Layout`), ``room_type`` and ``floor_plan``
     (not the condition's), ``categories`` (not one of :data:`~evalkit.layout.CATEGORIES`), ``finite``
     (a value that is no finite number, or a negative size), ``fixed`` (a door or window of the
     condition changed or missing), ``meta`` (not a JSON object).
@@ -138,9 +138,9 @@ def check_layout(cond: Condition, layout: Any) -> tuple[Layout | None, list[tupl
         return None, [("layout", f"returned a {type(layout).__name__}, not an evalkit.layout.Layout")]
     problems: list[tuple[str, str]] = []
     if layout.room_type != cond.room_type:
-        problems.append(("room type", f"room_type is {layout.room_type!r}, the condition's is {cond.room_type!r}"))
+        problems.append(("room_type", f"room_type is {layout.room_type!r}, the condition's is {cond.room_type!r}"))
     if layout.floor_plan != cond.floor_plan:
-        problems.append(("floor plan", "floor_plan is not the condition's (use cond.floor_plan)"))
+        problems.append(("floor_plan", "floor_plan is not the condition's (use cond.floor_plan)"))
     objects = []
     for i, o in enumerate(layout.objects):
         if not isinstance(o, Object):
