@@ -241,3 +241,108 @@ def test_sources_marked_filter_false_do_not_discard_sets(tmp_path):
     assert "random" not in set(sets["source"])
     m = stages.read_manifest(run)
     assert m["generate"]["not_in_sets"] == ["random"] and m["filter"]["intersection_share"]["random"] > 0
+
+
+MINE = '[sources.mine]\nsampler = "contract_samplers:{cls}"\n{options}'
+
+
+def test_generate_names_every_layout_and_keeps_the_samplers_own_meta(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(FIXTURES))
+    own = 'meta = {attempts = 3, source = "plain", floor_plan_id = "x", variation = 9, seed = 5}\n'
+    run = _small_run(tmp_path, 2, MINE.format(cls="Plain", options=own))
+    lays = read_layouts(run.layouts_path("mine", "bedroom-val-0003"))
+    assert [lay.id for lay in lays] == ["bedroom-val-0003/mine/00", "bedroom-val-0003/mine/01"]
+    assert lays[1].meta == {"source": "mine", "floor_plan_id": "bedroom-val-0003", "variation": 1, "seed": 0,
+                            "attempts": 3}  # fmt: skip
+    gt = read_layouts(run.layouts_path("ground-truth", "bedroom-val-0003"))[0]
+    assert gt.meta["seed"] == 0 and gt.meta["dataset_id"] == "bedroom-val-0003" and "dataset_seed" in gt.meta
+
+
+@pytest.mark.parametrize(
+    "cls,options,variation,expected",
+    [
+        ("Plain", 'room_type = "livingroom"\n', 0, "room_type is 'livingroom', the condition's is 'bedroom'"),
+        ("Plain", 'category = "sofa_bed"\n', 0, "].category: unknown category 'sofa_bed'"),
+        ("ReturnsNaN", "", 0, "].d is nan, not a finite number"),
+        ("Plain", "same_id = true\n", 1, "id 'same' is variation 0's too"),
+        ("MovesWindow", "", 0, "the condition's window at ("),
+    ],
+)
+def test_generate_refuses_a_bad_layout_naming_source_floor_plan_and_variation(tmp_path, monkeypatch, capsys, cls,
+                                                                              options, variation, expected):
+    monkeypatch.syspath_prepend(str(FIXTURES))
+    cfg = tmp_path / "bad.toml"
+    sources = MINE.format(cls=cls, options=options)
+    cfg.write_text(f"[data]\nrooms = 2\ntrain_rooms = 5\n[generate]\nvariations = 2\n{sources}")
+    assert main(["generate", str(cfg), "--out", str(tmp_path / "run")]) == 2
+    err = [ln for ln in capsys.readouterr().err.strip().splitlines() if not ln.startswith("generate ")]  # progress
+    assert len(err) == 1 and expected in err[0]
+    where = f"source 'mine' (sampler 'contract_samplers:{cls}'), floor plan 'bedroom-val-0000', variation {variation}"
+    assert err[0].startswith(f"evalkit: error: {where}: ")
+    assert not (tmp_path / "run" / "layouts" / "mine").exists()
+
+
+@pytest.fixture
+def scored_run(tmp_path):
+    run = _small_run(tmp_path, 2, '[sources.random]\nsampler = "random"\n')
+    stages.filter_sets(run.root, progress=False)
+    stages.score_run(run.root, progress=False)
+    return run
+
+
+def _one_line(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_a_malformed_run_folder_is_one_line_naming_file_and_field(scored_run, capsys):
+    import json
+
+    run = scored_run
+    scores = run.scores_csv.read_text().splitlines()
+    good = "\n".join(scores) + "\n"
+    # what the stage used to write for a sampler that left meta empty: no source, no floor plan
+    cells = scores[2].split(",")
+    cells[1] = cells[2] = ""
+    run.scores_csv.write_text("\n".join(scores[:2] + [",".join(cells)] + scores[3:]) + "\n")
+    assert main(["report", str(run.root)]) == 2
+    assert f"{run.scores_csv}:3: source: empty (written by `evalkit score RUN`)" in _one_line(capsys)
+    run.scores_csv.write_text(good.replace(",0,1\n", ",none,1\n", 1))
+    assert main(["report", str(run.root)]) == 2
+    assert ": collisions: expected a whole number, got 'none'" in _one_line(capsys)
+    run.scores_csv.write_text(good)
+    sets = run.sets_csv.read_text()
+    run.sets_csv.write_text(sets.replace(",1,,,\n", ",yes,,,\n", 1).replace(",0,intersection", ",yes,intersection", 1))
+    assert main(["report", str(run.root)]) == 2
+    assert f"{run.sets_csv}:" in (line := _one_line(capsys)) and ": kept: expected a whole number, got 'yes'" in line
+    run.sets_csv.write_text(sets)
+    # a layouts file whose identity is not the run's
+    path = run.layouts_path("random", "bedroom-val-0002")
+    lines = path.read_text().splitlines()
+    rec = json.loads(lines[1])
+    del rec["meta"]["source"]
+    path.write_text("\n".join([lines[0], json.dumps(rec), *lines[2:]]) + "\n")
+    assert main(["score", str(run.root)]) == 2
+    assert f"{path}:2: meta.source: expected 'random' (the file's folder), got None" in _one_line(capsys)
+    assert main(["filter", str(run.root)]) == 2
+    assert f"{path}:2: meta.source:" in _one_line(capsys)
+    rec["meta"].update(source="random", variation=0)
+    path.write_text("\n".join([lines[0], json.dumps(rec), *lines[2:]]) + "\n")
+    assert main(["score", str(run.root)]) == 2
+    assert f"{path}:2: meta.variation: expected 1, got 0" in _one_line(capsys)
+
+
+def test_report_readers_keep_labels_as_text_and_check_the_study_tables(tmp_path):
+    from evalkit.errors import InputError
+    from evalkit.run import RunFolder
+    from reports import tables
+
+    run = RunFolder(tmp_path)
+    run.results_dir.mkdir()
+    (run.results_dir / "realism.csv").write_text("method,realism,ci_low,ci_high\nNA,0.1,,\n1,-0.2,-0.3,0\n")
+    study = tables.read_study(run)
+    assert list(study["realism"]["method"]) == ["NA", "1"] and study["realism"]["realism"].tolist() == [0.1, -0.2]
+    (run.results_dir / "realism.csv").write_text("method,ci_low\nx,0\n")
+    with pytest.raises(InputError, match=r"realism.csv:1: missing columns realism, ci_high"):
+        tables.read_study(run)

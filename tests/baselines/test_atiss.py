@@ -218,3 +218,15 @@ def test_missing_pieces_give_one_clear_line(tmp_path, checkout):
     (tmp_path / "bad_stats.txt").write_text("{}")
     with pytest.raises(EvalkitError, match="missing 'bounds_translations'"):
         atiss.AtissSampler(f["config"], f["weights"], str(tmp_path / "bad_stats.txt"), atiss=str(checkout))
+
+
+def test_the_adapter_keeps_the_sampler_contract(tmp_path, checkout, capsys):
+    from evalkit.cli import main
+
+    # the stand-in's chair at the floor-plan centre, which lies inside each of the check's rooms
+    chair = (BEDROOM.index("chair"), [0, -1, 0], [0, 0, 0], 0.0)
+    f = make_files(tmp_path, BEDROOM, [[chair, chair]])
+    opts = [a for k in ("config", "weights", "stats") for a in ("--option", f"{k}={json.dumps(f[k])}")]
+    assert main(["sampler", "check", "atiss", *opts, "--option", f"atiss={json.dumps(str(checkout))}"]) == 0
+    out = capsys.readouterr().out
+    assert "atiss: the sampler keeps the contract" in out and "FAIL" not in out
