@@ -166,6 +166,18 @@ def test_other_broken_rules_and_an_unbuildable_sampler(monkeypatch, capsys):
     assert broken(category="sofa_bed") == {"categories"}
     assert broken(same_id=True) == {"ids"}
     assert broken(meta={"when": object()}) == {"meta"}
+
+    class Short(Plain):
+        def sample(self, conditions, n, *, seed):
+            return [lays[:-1] for lays in super().sample(conditions, n, seed=seed)]
+
+    class Raises(Plain):
+        def sample(self, conditions, n, *, seed):
+            raise ValueError("no model loaded")
+
+    assert set(samplercheck.run_check(Short(), conds, 2, 0).broken) == {"count"}
+    [fail] = samplercheck.run_check(Raises(), conds, 2, 0).findings
+    assert fail.rule == "runs" and not fail.ok and "sample() raised ValueError: no model loaded (at " in fail.text
     assert main(["sampler", "check", "contract_samplers:Nope"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot be loaded" in err[0]
