@@ -5,6 +5,7 @@ labelled report; broken samplers are named rule by rule; every built-in sampler 
 from __future__ import annotations
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -60,6 +61,16 @@ def test_readme_example_keeps_the_contract(user_folder, capsys):
     assert not [ln for ln in out if ln.startswith("FAIL")]
     assert re.search(r"speed: [\d.]+ layouts per second \(12 layouts", "\n".join(out))
     assert out[-1] == "mygen:MyGenerator: the sampler keeps the contract"
+
+
+def test_the_evalkit_script_finds_a_class_in_the_current_folder(user_folder):
+    # the `evalkit` console script, unlike `python -m evalkit`, has no current folder on its path
+    code = ("import os, sys; sys.path[:] = [p for p in sys.path if p not in ('', os.getcwd())]; "
+            "from evalkit.cli import main; sys.exit(main(['sampler', 'check', 'mygen:MyGenerator', '--n', '1']))")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-c", code], cwd=user_folder, env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert done.stdout.strip().splitlines()[-1] == "mygen:MyGenerator: the sampler keeps the contract"
 
 
 def test_readme_package_finds_the_example_by_its_entry_point_name(user_folder, capsys, monkeypatch):
