@@ -26,10 +26,12 @@ import tomllib
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from evalkit.errors import EvalkitError
-from evalkit.layout import Condition, Layout, Object
+
+if TYPE_CHECKING:  # evalkit.layout loads torch: only the command itself needs it, not `evalkit --help`
+    from evalkit.layout import Condition, Layout
 
 LAYOUT_RULES = ("layout", "room_type", "floor_plan", "categories", "finite", "fixed", "meta")
 RULES = ("runs", "count", *LAYOUT_RULES, "ids", "inside", "deterministic", "batch")
@@ -112,6 +114,8 @@ def context(rooms: Sequence[Layout], room_type: str):
 
 def _key(lay: Any) -> Any:
     """What "the same layout" compares: the objects (repr, so NaN equals NaN) and the room type."""
+    from evalkit.layout import Layout
+
     if not isinstance(lay, Layout):
         return repr(lay)
     return lay.room_type, tuple(repr(o) for o in lay.objects)
@@ -166,6 +170,8 @@ class _Tally:
 
 def run_check(sampler, conds: Sequence[Condition], n: int = 4, seed: int = 0) -> Report:
     """Every rule of the module docstring on ``sampler`` over ``conds``."""
+    from evalkit.samplers import check_layout
+
     t0 = time.perf_counter()
     out, why = _call(sampler, conds, n, seed)
     seconds = time.perf_counter() - t0
@@ -184,7 +190,7 @@ def run_check(sampler, conds: Sequence[Condition], n: int = 4, seed: int = 0) ->
         for v, lay in enumerate(lays):
             total += 1
             where = f"floor plan {cond.id!r} variation {v}"
-            clean, problems = _check_layout(cond, lay)
+            clean, problems = check_layout(cond, lay)
             for rule, what in problems:
                 tally.add(rule, where, what)
             if clean is None:
@@ -219,12 +225,6 @@ def run_check(sampler, conds: Sequence[Condition], n: int = 4, seed: int = 0) ->
     return Report(findings, sum(counts), seconds)
 
 
-def _check_layout(cond: Condition, lay: Any):
-    from evalkit.samplers import check_layout
-
-    return check_layout(cond, lay)
-
-
 def _same(rule: str, first: list[list[Any]], again: Callable, conds: Sequence[Condition], ok: str, bad: str) -> Finding:
     second, why = again()
     if second is None:
@@ -239,6 +239,8 @@ def _same(rule: str, first: list[list[Any]], again: Callable, conds: Sequence[Co
 
 
 def _first_difference(a: Any, b: Any) -> str:
+    from evalkit.layout import Layout, Object
+
     if not (isinstance(a, Layout) and isinstance(b, Layout)):
         return ""
     if len(a.objects) != len(b.objects):
