@@ -308,7 +308,10 @@ def test_a_malformed_run_folder_is_one_line_naming_file_and_field(scored_run, ca
     run.scores_csv.write_text("\n".join(scores[:2] + [",".join(cells)] + scores[3:]) + "\n")
     assert main(["report", str(run.root)]) == 2
     assert f"{run.scores_csv}:3: source: empty (written by `evalkit score RUN`)" in _one_line(capsys)
-    run.scores_csv.write_text(good.replace(",0,1\n", ",none,1\n", 1))
+    col = scores[0].split(",").index("collisions")
+    cells = scores[1].split(",")
+    cells[col] = "none"
+    run.scores_csv.write_text("\n".join([scores[0], ",".join(cells), *scores[2:]]) + "\n")
     assert main(["report", str(run.root)]) == 2
     assert ": collisions: expected a whole number, got 'none'" in _one_line(capsys)
     run.scores_csv.write_text(good)
