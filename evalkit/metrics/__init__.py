@@ -1,0 +1,9 @@
+"""The field's standard metrics beside the user study: FID and KID of top-down images against the
+ground truth, scene classification accuracy, category KL, and geometric plausibility per layout
+(navigability, opening clearance, out-of-bounds), each with an interval and its n.
+
+``evalkit metrics RUN`` (:mod:`evalkit.metrics.stage`) writes ``metrics.csv`` and ``metrics/``;
+the ``[metrics]`` config keys are declared in :mod:`evalkit.metrics.options`.
+"""
+
+METRICS = ("fid", "kid", "sca", "ckl", "navigability", "opening_clearance", "out_of_bounds")

@@ -1,0 +1,175 @@
+"""Geometric plausibility of each layout, batched: navigability, opening clearance, out-of-bounds.
+
+Every layout of a batch is rasterised at once on a grid of ``cell`` metres over its floor plan's
+bounds (padded to the batch's largest grid), as torch tensors (the GPU where present):
+
+- **navigability**: the free floor is the floor minus every furniture footprint dilated by a
+  person's radius (a rounded rectangle: cells within ``radius`` of the footprint). A door's
+  threshold is the free floor in its footprint and up to ``radius + 2·cell`` into the room; the
+  value is the share of free floor in the 4-connected components that touch a threshold (1 for an
+  empty room, 0 when furniture walls in every door; NaN without a door or free floor).
+  ``access_reachable`` is whether every piece of furniture with an access side (its interaction
+  region in :mod:`evalkit.ergonomics`; a bed's either side) has a reachable free cell in it.
+- **opening clearance** (lower is better): the share of each door's swing area, the union of the
+  quarter discs of radius ``w`` a leaf hinged at either jamb sweeps into the room (the hinge side
+  is not in the data), and of the floor ``window_depth`` deep in front of each window, that
+  furniture footprints cover; a layout's value is the mean over its openings (NaN without any).
+- **out_of_bounds**: the share of the furniture footprint area outside the floor plan (exact
+  polygon clipping, :func:`evalkit.geometry.box_outside_area`).
+
+Furniture here is every object but doors, windows, objects standing on others (tv, computer,
+table lamp) and chandeliers: what a person walks into. The room side of an opening is the side of
+its wall where the floor is.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from evalkit import ergonomics, geometry
+from evalkit.layout import CATEGORY_ID, Layout, LayoutBatch, role_table, to_batch
+
+COLUMNS = ("navigability", "access_reachable", "door_blocked", "window_blocked", "opening_clearance",
+           "out_of_bounds")  # fmt: skip
+
+
+@dataclass(frozen=True)
+class PlausibilityConfig:
+    person_radius: float = 0.2  # metres by which furniture grows for navigability
+    cell: float = 0.05  # raster cell, metres
+    window_depth: float = 0.5  # floor in front of a window that should stay clear, metres
+
+
+def obstacle_mask(batch: LayoutBatch) -> torch.Tensor:
+    """(B, N) bool: the objects a person walks into."""
+    never = role_table("supported", batch.category.device) | role_table("opening", batch.category.device)
+    never[CATEGORY_ID["chandelier"]] = True
+    never[CATEGORY_ID["room"]] = True
+    return batch.mask & ~never[batch.category]
+
+
+def _local(points: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Coordinates of points in each box's frame: points (B, P, 2), boxes (B, N, 5) ->
+    lateral and facing offsets (B, P, N)."""
+    dx = points[:, :, None, 0] - boxes[:, None, :, 0]
+    dy = points[:, :, None, 1] - boxes[:, None, :, 1]
+    c, s = torch.cos(boxes[:, None, :, 4]), torch.sin(boxes[:, None, :, 4])
+    return dx * c + dy * s, -dx * s + dy * c
+
+
+def _grid(batch: LayoutBatch, cell: float) -> tuple[torch.Tensor, torch.Tensor, int, int]:
+    """Cell centres (B, H·W, 2) over each floor plan's bounds and which of them are real (B, H·W)."""
+    v, vm = batch.vertices, batch.vertex_mask
+    big = torch.finfo(v.dtype).max
+    lo = torch.where(vm[..., None], v, torch.full_like(v, big)).amin(1)  # (B, 2)
+    hi = torch.where(vm[..., None], v, torch.full_like(v, -big)).amax(1)
+    n = torch.ceil((hi - lo) / cell).long().clamp_min(1)  # (B, 2) cells along x, y
+    W, H = int(n[:, 0].max()), int(n[:, 1].max())
+    iy, ix = torch.meshgrid(torch.arange(H, device=v.device), torch.arange(W, device=v.device), indexing="ij")
+    ix, iy = ix.reshape(-1), iy.reshape(-1)
+    pts = lo[:, None] + (torch.stack([ix, iy], -1)[None].to(v.dtype) + 0.5) * cell  # (B, H·W, 2)
+    real = (ix[None] < n[:, :1]) & (iy[None] < n[:, 1:])
+    return pts, real, H, W
+
+
+def _room_side(batch: LayoutBatch) -> torch.Tensor:
+    """(B, N) ±1: along which facing direction of each object the floor lies (for openings)."""
+    b = batch.boxes
+    u = torch.stack([-torch.sin(b[..., 4]), torch.cos(b[..., 4])], -1)
+    probe = b[..., :2] + u * (b[..., 3:4] / 2 + 0.05)
+    inside = geometry.points_in_polygon(probe, batch.vertices)
+    return torch.where(inside, 1.0, -1.0).to(b.dtype)
+
+
+def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityConfig()) -> dict[str, torch.Tensor]:
+    """The plausibility columns (:data:`COLUMNS`) for every layout of a batch, each (B,)."""
+    B, N = batch.mask.shape
+    dt = batch.boxes.dtype
+    pts, real, H, W = _grid(batch, cfg.cell)
+    floor = geometry.points_in_polygon(pts, batch.vertices) & real  # (B, P)
+    boxes = batch.boxes
+    lx, ly = _local(pts, boxes)  # (B, P, N)
+    hw, hd = boxes[:, None, :, 2] / 2, boxes[:, None, :, 3] / 2
+    ex, ey = (lx.abs() - hw).clamp_min(0), (ly.abs() - hd).clamp_min(0)
+    obst = obstacle_mask(batch)[:, None, :]  # (B, 1, N)
+    covered = ((lx.abs() <= hw) & (ly.abs() <= hd) & obst).any(-1) & floor  # (B, P) footprints
+    blocked = ((ex * ex + ey * ey <= cfg.person_radius**2) & obst).any(-1)
+    free = floor & ~blocked
+
+    # thresholds of the doors, on the room side
+    cat = batch.category
+    door = (cat == CATEGORY_ID["door"]) & batch.mask
+    window = (cat == CATEGORY_ID["window"]) & batch.mask
+    side = _room_side(batch)[:, None, :]  # (B, 1, N)
+    inward = ly * side  # distance into the room from each opening's centre line
+    reach = hd + cfg.person_radius + 2 * cfg.cell
+    threshold = (lx.abs() <= hw) & (inward >= -hd) & (inward <= reach) & door[:, None, :]
+    seeds = free & threshold.any(-1)
+
+    # components of the free floor (4-connected within each layout, never across layouts)
+    grid_free = free.reshape(B, H, W).cpu().numpy()
+    structure = np.zeros((3, 3, 3), dtype=bool)
+    structure[1] = [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
+    labels, _ = ndimage.label(grid_free, structure=structure)
+    labels = torch.from_numpy(labels.reshape(B, H * W)).to(free.device)
+    seed_labels = torch.unique(labels[seeds.to(free.device)])
+    seed_labels = seed_labels[seed_labels > 0]
+    reachable = torch.isin(labels, seed_labels) & free
+    n_free = free.sum(1).to(dt)
+    has_door = door.any(1)
+    nav = reachable.sum(1).to(dt) / n_free.clamp_min(1)
+    nav = torch.where(has_door & (n_free > 0), nav, torch.full_like(nav, float("nan")))
+    nav = torch.where(has_door & (n_free == 0), torch.zeros_like(nav), nav)
+
+    # access sides: a reachable cell inside any of an object's interaction regions
+    regions, rmask, kind = ergonomics.interaction_regions(batch)
+    needs = rmask & (kind != ergonomics.REGION_OPENING)[..., None] & obst[:, 0, :, None]  # (B, N, 2)
+    flat = regions.reshape(B, N * 2, 5)
+    rx, ry = _local(pts, flat)
+    in_region = (rx.abs() <= flat[:, None, :, 2] / 2) & (ry.abs() <= flat[:, None, :, 3] / 2)  # (B, P, 2N)
+    hit = (in_region & reachable[..., None]).any(1).reshape(B, N, 2)
+    ok = (hit & needs).any(-1) | ~needs.any(-1)
+    access = torch.where(has_door, ok.all(-1).to(dt), torch.full((B,), float("nan"), dtype=dt, device=ok.device))
+
+    # door swings and the floor in front of windows
+    w = boxes[:, None, :, 2]
+    into = inward - hd  # distance past the wall face into the room
+    swing = (into >= 0) & (((lx >= -w / 2) & ((lx + w / 2) ** 2 + into**2 <= w**2))
+                           | ((lx <= w / 2) & ((lx - w / 2) ** 2 + into**2 <= w**2)))  # fmt: skip
+    front = (into >= 0) & (into <= cfg.window_depth) & (lx.abs() <= hw)
+    zone = torch.where(door[:, None, :], swing, front & window[:, None, :]) & floor[..., None]  # (B, P, N)
+    area = zone.sum(1).to(dt)
+    share = (zone & covered[..., None]).sum(1).to(dt) / area.clamp_min(1)  # (B, N)
+    opening = (door | window) & (area > 0)
+
+    def mean_over(mask: torch.Tensor) -> torch.Tensor:
+        n = mask.sum(1).to(dt)
+        m = (share * mask).sum(1) / n.clamp_min(1)
+        return torch.where(n > 0, m, torch.full_like(m, float("nan")))
+
+    # out of bounds: exact areas
+    furn = batch.mask & ~role_table("opening", cat.device)[cat]
+    area_all = geometry.box_area(boxes) * furn
+    outside = geometry.box_outside_area(boxes, batch.vertices) * furn
+    total = area_all.sum(1)
+    oob = torch.where(total > 0, outside.sum(1) / total.clamp_min(1e-12), torch.zeros_like(total))
+    return {"navigability": nav, "access_reachable": access, "door_blocked": mean_over(door & opening),
+            "window_blocked": mean_over(window & opening), "opening_clearance": mean_over(opening),
+            "out_of_bounds": oob}  # fmt: skip
+
+
+def evaluate(layouts: Sequence[Layout], cfg: PlausibilityConfig = PlausibilityConfig(), *,
+             batch_size: int = 16, device: str | torch.device | None = None) -> dict[str, np.ndarray]:  # fmt: skip
+    """The plausibility columns for layouts, in order: ``{column: (len(layouts),) float}``."""
+    out: dict[str, list[np.ndarray]] = {c: [] for c in COLUMNS}
+    with torch.no_grad():
+        for i in range(0, len(layouts), batch_size):
+            batch = to_batch(layouts[i : i + batch_size], device=device)
+            for c, v in evaluate_batch(batch, cfg).items():
+                out[c].append(v.cpu().numpy().astype(float))
+    return {c: np.concatenate(v) if v else np.zeros(0) for c, v in out.items()}
