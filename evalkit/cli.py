@@ -84,6 +84,7 @@ COMMAND_MODULES = (
     "evalkit.stages",  # generate, filter, score RUN
     "evalkit.generator.cli",  # train, sample
     "evalkit.render.cli",  # render
+    "evalkit.metrics.stage",  # metrics
     "study.cli",  # study build/publish/collect/serve/simulate/analyze
     "reports.cli",  # report
     "evalkit.pipeline",  # pipeline

@@ -1,11 +1,11 @@
 """``evalkit pipeline CONFIG``: every stage in order, each skipped when it is up to date.
 
-generate → filter → score → render → study build → study answers (simulate, or collect from
+generate → filter → score → metrics → render → study build → study answers (simulate, or collect from
 Mechanical Turk, or export the local server's) → study analyze → report.
 
 A stage is up to date when its outputs exist and are newer than its inputs (as ``make`` decides);
 ``generate`` and ``render`` resume by themselves, file by file. The ``[pipeline]`` section chooses
-what runs: ``render = true|false``, ``study = "simulate" | "collect" | "local" | "none"``.
+what runs: ``render = true|false``, ``metrics = true|false``, ``study = "simulate" | "collect" | "local" | "none"``.
 """
 
 from __future__ import annotations
@@ -59,6 +59,10 @@ def stages_for(config: Path, run: RunFolder, settings: dict, workers: int | None
         Stage("score", lambda r: ["score", str(r.root), *w], lambda r: _files(r.layouts_dir, pattern="*.jsonl"),
               lambda r: [r.scores_csv]),
     ]  # fmt: skip
+    if settings["metrics"]:
+        out.append(Stage("metrics", lambda r: ["metrics", str(r.root)],
+                         lambda r: [*_files(r.layouts_dir, pattern="*.jsonl"), r.config_path],
+                         lambda r: [r.root / "metrics.csv"]))  # fmt: skip
     if settings["render"]:
         out.append(Stage("render", lambda r: ["render", str(r.root), *w], lambda r: [r.sets_csv],
                          lambda r: [r.renders_dir], always=True))  # fmt: skip
@@ -79,7 +83,7 @@ def stages_for(config: Path, run: RunFolder, settings: dict, workers: int | None
                          lambda r: [r.study_dir / "manifest.csv", results],
                          lambda r: [r.results_dir / "realism.csv"]))  # fmt: skip
     out.append(Stage("report", lambda r: ["report", str(r.root)],
-                     lambda r: [r.scores_csv, r.sets_csv, *_files(r.results_dir),
+                     lambda r: [r.scores_csv, r.sets_csv, r.root / "metrics.csv", *_files(r.results_dir),
                                 *_files(r.renders_dir, pattern="*.png")],
                      lambda r: [r.report_dir / "index.html"]))  # fmt: skip
     return out
@@ -93,6 +97,7 @@ def run_pipeline(config: str | Path, *, folder: str | Path | None = None, worker
     cfg = load_config(config, folder=folder)  # checks the whole config before any stage starts
     sec = cfg.section("pipeline")
     settings = {"render": sec.get("render", bool, default=True),
+                "metrics": sec.get("metrics", bool, default=True),
                 "study": sec.get("study", str, default="simulate", choices=STUDY_MODES)}  # fmt: skip
     run = RunFolder(cfg.folder)
     stages = stages_for(Path(cfg.path), run, settings, workers)

@@ -58,6 +58,49 @@ def _study_sets(run: RunFolder, sets: pd.DataFrame | None, cfg: dict) -> list[st
     return choose_study_sets(kept, int(study.get("sets", 50)), int(study.get("seed", 0)))
 
 
+def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], out: Path, headline: dict) -> dict:
+    """The "Distribution and plausibility" section: every number from metrics.csv."""
+    src = tables.rel(run, run.root / "metrics.csv")
+    _write_table(metrics, out / "tables" / "metrics.csv")
+    wide = tables.metrics_by_source(metrics)
+    _write_table(wide, out / "tables" / "metrics_by_source.csv")
+    present = set(metrics["metric"])
+    figs = []
+    if present & {"fid", "kid"}:
+        figs.append({**figures.fid_kid_chart(metrics, order, out / "figures"), "alt": "FID and KID per source",
+                     "table": "metrics.csv", "source": src,
+                     "caption": "FID and KID of each source's top-down images against the ground truth's; the "
+                                "ground-truth row compares two halves of its own floor plans."})  # fmt: skip
+    if "sca" in present:
+        figs.append({**figures.sca_chart(metrics, order, out / "figures"), "alt": "scene classification accuracy",
+                     "table": "metrics.csv", "source": src,
+                     "caption": "Scene classification accuracy per source; the dashed line is 50 %."})  # fmt: skip
+    if present & {"navigability", "opening_clearance", "out_of_bounds"}:
+        figs.append({**figures.plausibility_chart(metrics, order, out / "figures"), "alt": "plausibility per source",
+                     "table": "metrics.csv", "source": src,
+                     "caption": "Geometric plausibility per layout: means with 80 % intervals."})  # fmt: skip
+    n = metrics.groupby("metric")["n"].max().to_dict()
+    text = ("The metrics the field reports beside a user study (evalkit metrics). FID and KID compare Inception "
+            "features of 256² top-down images with the ground truth's (n images per source beside every value; FID "
+            "is biased upward at small n, KID is not); SCA is the test accuracy of a small CNN telling a source's "
+            "images from the ground truth's over 5 folds split by floor plan (50 % = indistinguishable); category "
+            "KL is KL(ground truth || source) of furniture-category frequencies; navigability is the share of free "
+            "floor (furniture dilated by a person's radius) reachable from the doors, openings blocked the share of "
+            "door swings and window fronts under furniture, out of bounds the share of footprint outside the floor "
+            "plan. The ground-truth rows of FID, KID and category KL compare two halves of its floor plans: what two "
+            "samples of one distribution reach at that n.")
+    n_fid = int(metrics.loc[metrics["metric"] == "fid", "n"].max()) if "fid" in present else 0
+    n_geo = int(n.get("navigability", 0))
+    if n_fid and n_geo and n_fid < n_geo:
+        text += (f" FID and KID use a per-source subset of {n_fid} layouts spread over the floor plans (the "
+                 f"[metrics] image_layouts option), the plausibility metrics up to {n_geo} per source.")
+    headline["metrics"] = {m: dict(zip(part["source"], part["value"], strict=True))
+                           for m, part in metrics.groupby("metric", sort=False)}  # fmt: skip
+    return {"id": "metrics", "title": "Distribution and plausibility", "text": text, "figures": figs,
+            "tables": [{"file": "metrics_by_source.csv", "source": src, "html": _html_table(wide),
+                        "note": "value [interval] (n)"}]}  # fmt: skip
+
+
 def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     """Write ``RUN/report/index.html`` with its figures and tables; returns the page's path."""
     run = RunFolder(run_dir)
@@ -164,6 +207,12 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
                                   "caption": "Share of each category among a source's furniture."}],
                      "tables": [{"file": "category_stats.csv", "source": lay_src, "html": _html_table(cat_stats)}]})
     headline["category_kl"] = dict(zip(cat_stats["source"], cat_stats["kl_to_ground_truth"], strict=True))
+
+    # distribution and plausibility metrics (evalkit metrics)
+    metrics = tables.read_metrics(run)
+    if metrics is not None:
+        sections.append(_metrics_section(run, metrics, order, out, headline))
+        sources_used.append(tables.rel(run, run.root / "metrics.csv"))
 
     # example renders and plans: the same sets for every source
     render_rows = []

@@ -122,3 +122,59 @@ def category_chart(freq: pd.DataFrame, out_dir: Path) -> dict[str, str]:
     ax.set_xticks(range(len(f.columns)), f.columns, rotation=25, ha="right", fontsize=8)
     fig.colorbar(im, ax=ax, label="share of the source's furniture")
     return _save(fig, out_dir, "category_frequencies")
+
+
+def _interval_panel(ax, part: pd.DataFrame, order: list[str], xlabel: str, zero: float | None = None) -> None:
+    """One metric per source: a dot with its interval, ground truth in grey."""
+    part = part.set_index("source").reindex([s for s in order if s in set(part["source"])])
+    y = np.arange(len(part))[::-1]
+    for yi, (s, r) in zip(y, part.iterrows(), strict=True):
+        color = GT_COLOR if s == GROUND_TRUTH else OTHER_COLOR
+        lo, hi = r["value"] - r["ci_low"], r["ci_high"] - r["value"]
+        err = None if np.isnan(lo) else [[max(lo, 0)], [max(hi, 0)]]
+        ax.errorbar(r["value"], yi, xerr=err, fmt="o", color=color, ecolor="black", capsize=3, lw=1)
+        ax.annotate(f"n={int(r['n'])}", (r["value"], yi), textcoords="offset points", xytext=(0, 6), fontsize=6,
+                    ha="center", color="#5a6275")  # fmt: skip
+    if zero is not None:
+        ax.axvline(zero, color=GT_COLOR, ls="--", lw=1)
+    labels = [f"{s} (gt halves)" if s == GROUND_TRUTH else s for s in part.index]
+    ax.set_yticks(y, labels, fontsize=8)
+    ax.set_xlabel(xlabel, fontsize=8)
+    ax.grid(axis="x", alpha=0.3)
+
+
+def fid_kid_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path) -> dict[str, str]:
+    """FID and KID of each source against the ground truth, with their intervals."""
+    fig, axes = plt.subplots(1, 2, figsize=(10, 0.42 * len(order) + 1.6), sharey=False)
+    _interval_panel(axes[0], metrics[metrics["metric"] == "fid"], order,
+                    "FID vs ground truth (80 % bootstrap spread; lower is better)", zero=0.0)  # fmt: skip
+    _interval_panel(axes[1], metrics[metrics["metric"] == "kid"], order,
+                    "KID vs ground truth (mean ± sd over subsets)", zero=0.0)  # fmt: skip
+    axes[1].set_yticklabels([])
+    fig.tight_layout()
+    return _save(fig, out_dir, "fid_kid")
+
+
+def sca_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path) -> dict[str, str]:
+    """Scene classification accuracy per source; 50 % is indistinguishable from the ground truth."""
+    part = metrics[metrics["metric"] == "sca"]
+    fig, ax = plt.subplots(figsize=(6.4, 0.42 * max(len(part), 1) + 1.4))
+    _interval_panel(ax, part, order, "scene classification accuracy (80 % t interval over folds)", zero=0.5)
+    ax.set_xlim(0.3, 1.02)
+    ax.text(0.5, 1.0, "50 %: indistinguishable", transform=ax.get_xaxis_transform(), ha="center", va="bottom",
+            fontsize=7, color=GT_COLOR)  # fmt: skip
+    return _save(fig, out_dir, "sca")
+
+
+def plausibility_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path) -> dict[str, str]:
+    """Navigability, openings blocked and out-of-bounds share per source (80 % intervals)."""
+    names = [("navigability", "navigability (share of free floor reachable; higher is better)"),
+             ("opening_clearance", "share of door swings / window fronts blocked (lower is better)"),
+             ("out_of_bounds", "share of footprint out of bounds (lower is better)")]  # fmt: skip
+    fig, axes = plt.subplots(1, 3, figsize=(13, 0.42 * len(order) + 1.6))
+    for i, (ax, (m, label)) in enumerate(zip(axes, names, strict=True)):
+        _interval_panel(ax, metrics[metrics["metric"] == m], order, label)
+        if i:
+            ax.set_yticklabels([])
+    fig.tight_layout()
+    return _save(fig, out_dir, "plausibility")

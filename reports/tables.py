@@ -13,7 +13,8 @@ import numpy as np
 import pandas as pd
 
 from evalkit.errors import EvalkitError
-from evalkit.layout import CATEGORIES, read_layouts
+from evalkit.layout import read_layouts
+from evalkit.metrics import categories
 from evalkit.run import GROUND_TRUTH, RunFolder
 
 Z80 = 1.2815515655446004  # two-sided 80 % normal quantile (the paper's error bars)
@@ -90,8 +91,8 @@ def geometry_by_source(scores: pd.DataFrame, sets: pd.DataFrame | None, min_insi
 
 def categories_by_source(run: RunFolder, sources: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Category frequencies of the furniture per source, the KL divergence of each source's
-    distribution from the ground truth's (``KL(gt || source)``, as ATISS reports it, with 1e-6
-    smoothing), and object counts."""
+    distribution from the ground truth's (:func:`evalkit.metrics.categories.kl_divergence`), and
+    object counts."""
     counts: dict[str, Counter] = {}
     per_layout: dict[str, list[int]] = {}
     for s in sources:
@@ -106,15 +107,14 @@ def categories_by_source(run: RunFolder, sources: list[str]) -> tuple[pd.DataFra
                 c.update(furn)
                 n_obj.append(len(furn))
         counts[s], per_layout[s] = c, n_obj
-    cats = [c for c in CATEGORIES[3:]]
+    cats = list(categories.FURNITURE)
     freq = pd.DataFrame({s: [counts[s][c] for c in cats] for s in sources}, index=cats)
     freq = freq.div(freq.sum(axis=0).replace(0, 1), axis=1)
     freq.index.name = "category"
     stats = []
-    p = freq[GROUND_TRUTH].to_numpy() + 1e-6 if GROUND_TRUTH in freq else None
     for s in sources:
-        q = freq[s].to_numpy() + 1e-6
-        kl = float(np.sum(p / p.sum() * np.log((p / p.sum()) / (q / q.sum())))) if p is not None else math.nan
+        kl = categories.kl_divergence(freq[GROUND_TRUTH].to_numpy(), freq[s].to_numpy()) \
+            if GROUND_TRUTH in freq else math.nan
         n = np.asarray(per_layout[s] or [0])
         stats.append({"source": s, "kl_to_ground_truth": kl, "mean_objects": float(n.mean()),
                       "min_objects": int(n.min()), "max_objects": int(n.max())})  # fmt: skip
@@ -147,3 +147,37 @@ def read_study(run: RunFolder) -> dict | None:
 
 def rel(run: RunFolder, path: Path) -> str:
     return str(Path(path).relative_to(run.root))
+
+
+METRIC_LABELS = {"fid": "FID", "kid": "KID", "sca": "SCA", "ckl": "category KL", "navigability": "navigability",
+                 "access_reachable": "every access side reachable", "opening_clearance": "openings blocked",
+                 "out_of_bounds": "footprint out of bounds"}  # fmt: skip
+
+
+def read_metrics(run: RunFolder) -> pd.DataFrame | None:
+    """``metrics.csv`` (long format) if the run has one."""
+    path = run.root / "metrics.csv"
+    if not path.exists():
+        return None
+    df = pd.read_csv(path)
+    missing = {"source", "metric", "value", "ci_low", "ci_high", "n"} - set(df.columns)
+    if missing:
+        raise EvalkitError(f"{path}: missing columns {', '.join(sorted(missing))}")
+    return df
+
+
+def metrics_by_source(metrics: pd.DataFrame) -> pd.DataFrame:
+    """One row per source, one column per metric: ``value [ci_low, ci_high] (n)`` as text, in the
+    order metrics.csv gives them."""
+    cells: dict[str, dict[str, str]] = {}
+    for r in metrics.itertuples(index=False):
+        ci = "" if math.isnan(r.ci_low) else f" [{_num(r.ci_low)}, {_num(r.ci_high)}]"
+        cells.setdefault(r.source, {})[METRIC_LABELS.get(r.metric, r.metric)] = f"{_num(r.value)}{ci} ({r.n})"
+    cols = list(dict.fromkeys(METRIC_LABELS.get(m, m) for m in metrics["metric"]))
+    return pd.DataFrame([{"source": s, **{c: cells[s].get(c, "") for c in cols}} for s in _order(cells)])
+
+
+def _num(v: float) -> str:
+    if math.isnan(v):
+        return "–"
+    return f"{v:.3g}" if abs(v) >= 0.01 or v == 0 else f"{v:.2e}"

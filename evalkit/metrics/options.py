@@ -24,7 +24,8 @@ class Key:
 KEYS: tuple[Key, ...] = (
     Key("metrics", list, list(METRICS), f"which metrics to compute, any of {', '.join(METRICS)}"),
     Key("layouts", int, None, "layouts per source (a seeded subset; default all; ATISS's protocol uses 1,000)", 1),
-    Key("inception_layouts", int, None, "layouts per source for FID/KID (a subset of `layouts`; default all)", 2),
+    Key("image_layouts", int, None, "layouts per source for FID and KID (a subset of `layouts`; default all)", 4),
+    Key("sca_layouts", int, None, "layouts per source for scene classification (a subset of `layouts`)", 4),
     Key("image_size", int, 256, "side of the top-down images in pixels", 32),
     Key("seed", int, None, "seed of subsets, bootstrap, folds and training (default: [run] seed)"),
     Key("inception", str, None, "path to the TorchScript Inception network (default: the evalkit[metrics] copy)"),
@@ -44,7 +45,8 @@ KEYS: tuple[Key, ...] = (
 class MetricsOptions:
     metrics: tuple[str, ...] = METRICS
     layouts: int | None = None
-    inception_layouts: int | None = None
+    image_layouts: int | None = None
+    sca_layouts: int | None = None
     image_size: int = 256
     seed: int = 0
     inception: str | None = None

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+import torch
 
 from evalkit.cli import main
 from evalkit.run import RunFolder
@@ -29,6 +30,10 @@ filter = false
 sampler = "retrieval"
 [pipeline]
 render = false
+[metrics]
+inception = "NET"
+sca_epochs = 2
+sca_image_size = 32
 [study]
 sets = 4
 workers = 4
@@ -36,11 +41,18 @@ pairs_per_hit = 4
 """
 
 
+class PooledFeatures(torch.nn.Module):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.nn.functional.adaptive_avg_pool2d(x, 8).reshape(len(x), -1).repeat(1, 11)[:, :2048]
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> RunFolder:
     tmp = tmp_path_factory.mktemp("report")
     cfg = tmp / "rep.toml"
-    cfg.write_text(CONFIG)
+    net = tmp / "net.pt"  # a stand-in for the Inception network, which takes seconds an image on a CPU
+    torch.jit.script(PooledFeatures()).save(str(net))
+    cfg.write_text(CONFIG.replace("NET", str(net)))
     assert main(["pipeline", str(cfg), "--out", str(tmp / "run")]) == 0
     return RunFolder(tmp / "run")
 
@@ -50,7 +62,8 @@ def test_pipeline_makes_every_stage_output(run):
               run.report_dir / "index.html", run.report_dir / "headline.json"):
         assert p.exists(), p
     figs = sorted(p.name for p in (run.report_dir / "figures").iterdir())
-    for name in ("ergo_by_source", "realism", "study_funnel", "geometry_by_source", "category_frequencies"):
+    for name in ("ergo_by_source", "realism", "study_funnel", "geometry_by_source", "category_frequencies",
+                 "fid_kid", "sca", "plausibility"):
         assert f"{name}.png" in figs and f"{name}.pdf" in figs
 
 
@@ -58,7 +71,7 @@ def test_rerun_skips_up_to_date_stages(run, capsys):
     capsys.readouterr()
     assert main(["pipeline", str(Path(run.root).parent / "rep.toml"), "--out", str(run.root)]) == 0
     out = capsys.readouterr().out
-    for stage in ("filter", "score", "study build", "study simulate", "study analyze", "report"):
+    for stage in ("filter", "score", "metrics", "study build", "study simulate", "study analyze", "report"):
         assert f"{stage}: up to date" in out, out
 
 
@@ -82,6 +95,19 @@ def test_headline_numbers_equal_a_recomputation_from_the_csvs(run):
     v = scores.loc[scores["source"] == "retrieval", "ergo"]
     half = 1.2815515655446004 * v.std(ddof=1) / math.sqrt(len(v))
     assert table.loc["retrieval", "ci80_high"] == pytest.approx(v.mean() + half, rel=1e-5)
+
+
+def test_the_metrics_section_traces_every_number_to_metrics_csv(run):
+    metrics = pd.read_csv(run.root / "metrics.csv")
+    head = json.loads((run.report_dir / "headline.json").read_text())
+    assert "metrics.csv" in head["sources"]
+    for r in metrics.itertuples():
+        assert head["metrics"][r.metric][r.source] == pytest.approx(r.value, rel=1e-12, nan_ok=True)
+    page = (run.report_dir / "index.html").read_text()
+    assert "Distribution and plausibility" in page and "tables/metrics_by_source.csv" in page
+    wide = pd.read_csv(run.report_dir / "tables" / "metrics_by_source.csv").set_index("source")
+    fid = metrics[(metrics["metric"] == "fid") & (metrics["source"] == "random")].iloc[0]
+    assert wide.loc["random", "FID"].endswith(f"({fid.n})") and f"{fid.value:.3g}" in wide.loc["random", "FID"]
 
 
 @pytest.mark.slow

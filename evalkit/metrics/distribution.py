@@ -1,0 +1,119 @@
+"""FID and KID between two sets of image features, with intervals.
+
+- FID (Heusel et al. 2017): ``|mu1 - mu2|² + tr(S1 + S2 - 2 (S1 S2)^½)`` with the matrix square
+  root from :func:`scipy.linalg.sqrtm` (:func:`fid_from_stats`). With fewer images than feature
+  dimensions, as in a small run, both covariances are of low rank and ``sqrtm`` is ill-posed; there
+  :func:`fid` uses the exact identity ``tr (S1 S2)^½ = ‖A Bᵀ‖_* / √((n1-1)(n2-1))`` (A, B the
+  centred features; the nuclear norm is the sum of singular values), which is the same number
+  (tests check both against each other) at the cost of an ``n1 × n2`` SVD.
+- KID (Bińkowski et al. 2018): the unbiased MMD² with the kernel ``(x·y / d + 1)³``, averaged
+  over random subsets, with its standard deviation over them.
+
+FID is biased upward at small n; KID is not. Every value goes out with its n.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import scipy.linalg
+
+Z80 = 1.2815515655446004
+
+
+def feature_stats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (d,) and covariance (d, d) of features ``x : (n, d)``."""
+    x = np.asarray(x, dtype=np.float64)
+    return x.mean(0), np.cov(x, rowvar=False)
+
+
+def fid_from_stats(mu1: np.ndarray, s1: np.ndarray, mu2: np.ndarray, s2: np.ndarray) -> float:
+    """The usual formula; ``sqrtm`` of ``S1 S2``, retried with a small ridge when it is not finite."""
+    diff = mu1 - mu2
+    covmean = scipy.linalg.sqrtm(s1 @ s2)
+    if not np.isfinite(covmean).all():
+        ridge = np.eye(s1.shape[0]) * 1e-6
+        covmean = scipy.linalg.sqrtm((s1 + ridge) @ (s2 + ridge))
+    covmean = np.real(covmean)
+    return float(diff @ diff + np.trace(s1) + np.trace(s2) - 2 * np.trace(covmean))
+
+
+def fid(x: np.ndarray, y: np.ndarray) -> float:
+    """FID between features ``x : (n1, d)`` and ``y : (n2, d)`` (n1, n2 >= 2)."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if len(x) < 2 or len(y) < 2:
+        raise ValueError(f"FID needs at least two images on each side, got {len(x)} and {len(y)}")
+    d = x.shape[1]
+    if min(len(x), len(y)) > d:
+        return fid_from_stats(*feature_stats(x), *feature_stats(y))
+    a, b = x - x.mean(0), y - y.mean(0)
+    diff = x.mean(0) - y.mean(0)
+    c1, c2 = len(x) - 1, len(y) - 1
+    nuclear = np.linalg.svd(a @ b.T, compute_uv=False).sum()
+    value = diff @ diff + (a * a).sum() / c1 + (b * b).sum() / c2 - 2 * nuclear / np.sqrt(c1 * c2)
+    return float(max(value, 0.0))
+
+
+def _groups(labels: Sequence) -> tuple[list, dict]:
+    index: dict = {}
+    for i, g in enumerate(labels):
+        index.setdefault(g, []).append(i)
+    return list(index), index
+
+
+def fid_interval(x: np.ndarray, y: np.ndarray, x_groups: Sequence, y_groups: Sequence, *, replicates: int,
+                 rng: np.random.Generator, level: float = 0.8) -> tuple[float, float, float]:  # fmt: skip
+    """``(fid, low, high)``: FID and a bootstrap interval over groups (floor plans), centred on it.
+
+    Each replicate draws floor plans with replacement and takes every image of the drawn floor
+    plans on both sides (a paired draw: both sides see the same floor plans). Repeated images push
+    bootstrap FIDs up, so their own centre is not used: the interval is the spread of their central
+    ``level`` share about their mean, laid around the value, ``[fid - (m - q_lo), fid + (q_hi - m)]``,
+    clipped at 0. It says how much FID moves with the floor plans drawn, not how biased it is.
+    """
+    value = fid(x, y)
+    gx, ix = _groups(x_groups)
+    _, iy = _groups(y_groups)
+    shared = [g for g in gx if g in iy]
+    if len(shared) < 2:
+        return value, float("nan"), float("nan")
+    reps = []
+    for _ in range(replicates):
+        pick = rng.integers(len(shared), size=len(shared))
+        sx = np.concatenate([ix[shared[p]] for p in pick])
+        sy = np.concatenate([iy[shared[p]] for p in pick])
+        if len(set(sx.tolist())) < 2 or len(set(sy.tolist())) < 2:
+            continue
+        reps.append(fid(x[sx], y[sy]))
+    if not reps:
+        return value, float("nan"), float("nan")
+    q_lo, q_hi = np.quantile(reps, [(1 - level) / 2, (1 + level) / 2])
+    m = float(np.mean(reps))
+    return value, float(max(value - (m - q_lo), 0.0)), float(value + (q_hi - m))
+
+
+def mmd2_unbiased(x: np.ndarray, y: np.ndarray) -> float:
+    """Unbiased MMD² of two sets with the cubic polynomial kernel ``(x·y / d + 1)³``."""
+    d = x.shape[1]
+    m, n = len(x), len(y)
+    kxx = (x @ x.T / d + 1) ** 3
+    kyy = (y @ y.T / d + 1) ** 3
+    kxy = (x @ y.T / d + 1) ** 3
+    return float((kxx.sum() - np.trace(kxx)) / (m * (m - 1)) + (kyy.sum() - np.trace(kyy)) / (n * (n - 1))
+                 - 2 * kxy.mean())  # fmt: skip
+
+
+def kid(x: np.ndarray, y: np.ndarray, *, subsets: int = 100, subset_size: int = 1000,
+        rng: np.random.Generator) -> tuple[float, float, int]:  # fmt: skip
+    """``(mean, std, size)`` of the unbiased MMD² over ``subsets`` random subsets of ``size``
+    images from each side; the size is at most half the smaller set, so subsets differ."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    size = int(min(subset_size, len(x) // 2, len(y) // 2))
+    if size < 2:
+        raise ValueError(f"KID needs at least four images on each side, got {len(x)} and {len(y)}")
+    vals = [mmd2_unbiased(x[rng.choice(len(x), size, replace=False)], y[rng.choice(len(y), size, replace=False)])
+            for _ in range(subsets)]  # fmt: skip
+    return float(np.mean(vals)), float(np.std(vals, ddof=1)), size

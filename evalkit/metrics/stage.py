@@ -1,0 +1,402 @@
+"""``evalkit metrics RUN``: the field's standard metrics for every source of a run.
+
+Writes ``metrics.csv`` (long format: ``source, metric, value, ci_low, ci_high, n``) and
+``metrics/``: ``geometry.csv`` (the plausibility values of every layout), ``topdown/<source>/``
+(the images FID, KID and SCA see), ``features/`` (Inception features by image hash) and
+``sca/<source>.json`` (each source's folds). Images already written, features already computed
+and classifiers already trained on the same inputs are kept, so a killed run resumes and a rerun
+costs little.
+
+Intervals (``ci_low``, ``ci_high``):
+
+- navigability, access_reachable, opening_clearance, out_of_bounds: the mean over layouts with
+  its 80 % normal interval; n layouts with a value (NaN ones, e.g. no door, left out);
+- fid: an 80 % bootstrap interval over floor plans centred on the value; ckl: the percentile bootstrap 80 %
+  interval over floor plans; kid: mean ± one standard deviation over subsets;
+- sca: mean test accuracy over the folds with its 80 % t interval;
+- the ground truth's own fid, kid and ckl rows compare one half of its floor plans with the other
+  half (20 random halvings: their mean and 10th–90th percentiles), the values two samples of the
+  same distribution reach at that n; the ground truth has no sca row (it is the other class).
+
+The ground truth repeats its one layout per variation; it counts once per floor plan here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from evalkit.errors import EvalkitError
+from evalkit.io import atomic_write
+from evalkit.layout import Layout, read_layouts
+from evalkit.metrics import METRICS, categories, distribution, plausibility, topdown
+from evalkit.metrics.options import MetricsOptions, read_options
+from evalkit.run import GROUND_TRUTH, RunFolder, safe_name
+
+Z80 = distribution.Z80
+HALVINGS = 20
+COLUMNS = ("source", "metric", "value", "ci_low", "ci_high", "n")
+
+
+def metrics_csv(run: RunFolder) -> Path:
+    return run.root / "metrics.csv"
+
+
+def metrics_dir(run: RunFolder) -> Path:
+    return run.root / "metrics"
+
+
+def options_for(run: RunFolder) -> MetricsOptions:
+    from evalkit.config import Section
+
+    raw = run.config() if run.config_path.exists() else {}
+    values = raw.get("metrics", {})
+    text = run.config_path.read_text(encoding="utf-8") if run.config_path.exists() else ""
+    section = Section(run.config_path, text, "metrics", values if isinstance(values, dict) else {})
+    if not isinstance(values, dict):
+        raise section.error(None, "must be a table")
+    seed = raw.get("run", {}).get("seed", 0) if isinstance(raw.get("run", {}), dict) else 0
+    return read_options(section, run_seed=int(seed))
+
+
+# ---------------------------------------------------------------------------------------------- layouts
+
+
+def _floor_plan(lay: Layout) -> str:
+    return str(lay.meta.get("floor_plan_id", lay.id.rsplit("/", 2)[0]))
+
+
+def _variation(lay: Layout) -> int:
+    v = lay.meta.get("variation")
+    return int(v) if v is not None else int(lay.id.rsplit("/", 1)[-1])
+
+
+def read_source(run: RunFolder, source: str) -> list[Layout]:
+    lays: list[Layout] = []
+    for path in sorted((run.layouts_dir / source).glob("*.jsonl")):
+        lays.extend(read_layouts(path))
+    return lays
+
+
+def spread_subset(layouts: Sequence[Layout], n: int | None, seed: int) -> list[Layout]:
+    """``n`` layouts spread evenly over the floor plans: each floor plan's variations in a seeded
+    order that depends on the floor plan only (so every source keeps the same sets), dealt one
+    floor plan after another. All of them, in their order, when ``n`` is None or large enough."""
+    if n is None or n >= len(layouts):
+        return list(layouts)
+    by_fp: dict[str, list[Layout]] = {}
+    for lay in layouts:
+        by_fp.setdefault(_floor_plan(lay), []).append(lay)
+    ranked = []
+    for fp, lays in by_fp.items():
+        key = int(hashlib.sha256(f"{seed}/{fp}".encode()).hexdigest()[:8], 16)
+        variations = sorted({_variation(x) for x in lays})
+        order = np.random.default_rng(key).permutation(len(variations))
+        rank = {variations[j]: r for r, j in enumerate(order)}
+        ranked.extend((rank[_variation(x)], fp, _variation(x), x) for x in lays)
+    ranked.sort(key=lambda t: t[:3])
+    return sorted((t[3] for t in ranked[:n]), key=lambda x: (_floor_plan(x), _variation(x)))
+
+
+def unique_ground_truth(layouts: Sequence[Layout]) -> list[Layout]:
+    """The ground truth's one layout per floor plan (its file repeats it per variation)."""
+    seen: dict[str, Layout] = {}
+    for lay in layouts:
+        seen.setdefault(_floor_plan(lay), lay)
+    return list(seen.values())
+
+
+# ---------------------------------------------------------------------------------------------- summaries
+
+
+def mean_interval(values: np.ndarray) -> tuple[float, float, float, int]:
+    v = np.asarray(values, dtype=float)
+    v = v[~np.isnan(v)]
+    n = len(v)
+    if n == 0:
+        return math.nan, math.nan, math.nan, 0
+    m = float(v.mean())
+    half = Z80 * float(v.std(ddof=1)) / math.sqrt(n) if n > 1 else math.nan
+    return m, m - half, m + half, n
+
+
+def _halves(groups: Sequence[str], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    names = sorted(set(groups))
+    pick = set(np.asarray(names)[rng.permutation(len(names))[: len(names) // 2]].tolist())
+    mask = np.array([g in pick for g in groups])
+    return np.flatnonzero(mask), np.flatnonzero(~mask)
+
+
+def _percentile_row(values: list[float]) -> tuple[float, float, float]:
+    if not values:
+        return math.nan, math.nan, math.nan
+    lo, hi = np.quantile(values, [0.1, 0.9])
+    return float(np.mean(values)), float(lo), float(hi)
+
+
+def category_kl_rows(counts: dict[str, np.ndarray], groups: dict[str, list[str]], opts: MetricsOptions) -> list[dict]:
+    """``ckl`` per source: KL(gt || source) and its bootstrap interval over the source's floor plans."""
+    if GROUND_TRUTH not in counts:
+        return []
+    gt = categories.frequencies(counts[GROUND_TRUTH])
+    rng = np.random.default_rng(opts.seed)
+    rows = []
+    for s, c in counts.items():
+        if s == GROUND_TRUTH:
+            vals = []
+            for _ in range(HALVINGS):
+                a, b = _halves(groups[s], rng)
+                vals.append(categories.kl_divergence(categories.frequencies(c[a]), categories.frequencies(c[b])))
+            rows.append(_row(s, "ckl", *_percentile_row(vals), len(c)))
+            continue
+        value = categories.kl_divergence(gt, categories.frequencies(c))
+        by_fp: dict[str, list[int]] = {}
+        for i, g in enumerate(groups[s]):
+            by_fp.setdefault(g, []).append(i)
+        fps = list(by_fp.values())
+        reps = []
+        for _ in range(opts.bootstrap):
+            idx = np.concatenate([fps[j] for j in rng.integers(len(fps), size=len(fps))])
+            reps.append(categories.kl_divergence(gt, categories.frequencies(c[idx])))
+        lo, hi = np.quantile(reps, [0.1, 0.9])
+        rows.append(_row(s, "ckl", value, float(lo), float(hi), len(c)))
+    return rows
+
+
+def _row(source: str, metric: str, value: float, low: float, high: float, n: int) -> dict:
+    return {"source": source, "metric": metric, "value": value, "ci_low": low, "ci_high": high, "n": int(n)}
+
+
+# ---------------------------------------------------------------------------------------------- images
+
+
+class Images:
+    """Top-down images of layouts, drawn once per call and written to ``metrics/topdown/`` when
+    missing or older than their layouts file."""
+
+    def __init__(self, run: RunFolder, size: int):
+        self.run, self.size = run, size
+        self.folder = metrics_dir(run) / "topdown"
+        self.written = 0
+
+    def path(self, source: str, lay: Layout) -> Path:
+        return self.folder / source / f"{safe_name(lay.id)}.png"
+
+    def draw(self, source: str, layouts: Sequence[Layout]) -> tuple[np.ndarray, list[str]]:
+        """Palette-index images ``(n, S, S)`` and their hashes."""
+        from evalkit.metrics.inception import image_hash
+
+        index = topdown.draw_indices(layouts, self.size)
+        for lay, img in zip(layouts, index, strict=True):
+            path = self.path(source, lay)
+            src = self.run.layouts_path(source, _floor_plan(lay))
+            if not path.exists() or (src.exists() and path.stat().st_mtime_ns < src.stat().st_mtime_ns):
+                topdown.save_png(img, path)
+                self.written += 1
+        return index, [image_hash(img, topdown.PALETTE) for img in index]
+
+
+def inception_features(net, cache, index: np.ndarray, hashes: list[str], progress: bool) -> np.ndarray:
+    todo = cache.missing(hashes)
+    if todo:
+        where = {h: i for i, h in enumerate(hashes)}
+        t0 = time.perf_counter()
+        step = 32
+        for i in range(0, len(todo), step):
+            part = todo[i : i + step]
+            rgb = topdown.colorize(index[[where[h] for h in part]])
+            cache.add(part, net.features(rgb))
+        if progress:
+            dt = time.perf_counter() - t0
+            print(f"  inception: {len(todo)} new images in {dt:.1f} s ({len(todo) / max(dt, 1e-9):.1f}/s, "
+                  f"{net.device})", flush=True)  # fmt: skip
+    return cache.get(hashes)
+
+
+# ---------------------------------------------------------------------------------------------- the stage
+
+
+def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, progress: bool = True) -> pd.DataFrame:
+    """Compute the chosen metrics for every source of a run; writes ``metrics.csv`` and ``metrics/``."""
+    run = RunFolder(run_dir)
+    run.require(run.layouts_dir, "generate")
+    opts = options_for(run)
+    sources = run.sources()
+    if GROUND_TRUTH not in sources:
+        raise EvalkitError(f"{run.layouts_dir}: no {GROUND_TRUTH} layouts; the metrics compare against them")
+    want = set(opts.metrics)
+    t_all = time.perf_counter()
+    layouts: dict[str, list[Layout]] = {}
+    for s in sources:
+        lays = read_source(run, s)
+        if s == GROUND_TRUTH:
+            lays = unique_ground_truth(lays)
+        layouts[s] = spread_subset(lays, opts.layouts, opts.seed)
+    rows: list[dict] = []
+
+    # plausibility, per layout
+    geo_names = ("navigability", "opening_clearance", "out_of_bounds")
+    if want & set(geo_names):
+        cfg = plausibility.PlausibilityConfig(opts.person_radius, opts.cell, opts.window_depth)
+        frames = []
+        for s in sources:
+            vals = plausibility.evaluate(layouts[s], cfg)
+            df = pd.DataFrame({"id": [x.id for x in layouts[s]], "source": s,
+                               "floor_plan_id": [_floor_plan(x) for x in layouts[s]],
+                               "variation": [_variation(x) for x in layouts[s]], **vals})  # fmt: skip
+            frames.append(df)
+            for name in ("navigability", "access_reachable", "opening_clearance", "out_of_bounds"):
+                if ("navigability" if name == "access_reachable" else name) in want:
+                    rows.append(_row(s, name, *mean_interval(vals[name])))
+            if progress:
+                print(f"  plausibility {s}: {len(layouts[s])} layouts", flush=True)
+        geo = pd.concat(frames, ignore_index=True)
+        with atomic_write(metrics_dir(run) / "geometry.csv") as fh:
+            geo.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
+
+    # category KL
+    if "ckl" in want:
+        counts = {s: categories.count_matrix(layouts[s]) for s in sources}
+        groups = {s: [_floor_plan(x) for x in layouts[s]] for s in sources}
+        rows.extend(category_kl_rows(counts, groups, opts))
+
+    images = Images(run, opts.image_size)
+    if want & {"fid", "kid"}:
+        rows.extend(_fid_kid(run, layouts, images, opts, inception, want, progress))
+    if "sca" in want:
+        rows.extend(_sca(run, layouts, images, opts, progress))
+
+    order = {m: i for i, m in enumerate((*METRICS, "access_reachable"))}
+    table = pd.DataFrame(rows, columns=COLUMNS)
+    table["_s"] = table["source"].map({s: i for i, s in enumerate(sources)})
+    table["_m"] = table["metric"].map(order)
+    table = table.sort_values(["_m", "_s"], kind="stable").drop(columns=["_s", "_m"]).reset_index(drop=True)
+    with atomic_write(metrics_csv(run)) as fh:
+        table.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
+    if progress:
+        print(format_table(table))
+        print(f"wrote {metrics_csv(run)} ({images.written} new images) in {time.perf_counter() - t_all:.1f} s")
+    return table
+
+
+def _fid_kid(run, layouts, images: Images, opts: MetricsOptions, inception, want, progress) -> list[dict]:
+    from evalkit.metrics.inception import FeatureCache, Inception
+
+    path = inception or opts.inception
+    net = Inception(path)
+    cache = FeatureCache(metrics_dir(run) / "features" / net.sha1[:12])
+    feats, groups = {}, {}
+    for s, lays in layouts.items():
+        sub = spread_subset(lays, opts.image_layouts, opts.seed) if s != GROUND_TRUTH else lays
+        index, hashes = images.draw(s, sub)
+        feats[s] = inception_features(net, cache, index, hashes, progress)
+        groups[s] = [_floor_plan(x) for x in sub]
+        if progress:
+            print(f"  {s}: {len(sub)} images", flush=True)
+    rng = np.random.default_rng(opts.seed)
+    gt = feats[GROUND_TRUTH]
+    rows = []
+    for s in layouts:
+        x = feats[s]
+        if s == GROUND_TRUTH:
+            fids, kids = [], []
+            for _ in range(HALVINGS):
+                a, b = _halves(groups[s], rng)
+                if len(a) >= 2 and len(b) >= 2:
+                    fids.append(distribution.fid(x[a], x[b]))
+                if len(a) >= 4 and len(b) >= 4:
+                    kids.append(distribution.mmd2_unbiased(x[a], x[b]))
+            if "fid" in want:
+                rows.append(_row(s, "fid", *_percentile_row(fids), len(x)))
+            if "kid" in want:
+                rows.append(_row(s, "kid", *_percentile_row(kids), len(x)))
+            continue
+        if "fid" in want:
+            value, lo, hi = distribution.fid_interval(x, gt, groups[s], groups[GROUND_TRUTH],
+                                                      replicates=opts.bootstrap, rng=rng)  # fmt: skip
+            rows.append(_row(s, "fid", value, lo, hi, len(x)))
+        if "kid" in want:
+            mean, sd, _ = distribution.kid(x, gt, subsets=opts.kid_subsets, subset_size=opts.kid_subset_size, rng=rng)
+            rows.append(_row(s, "kid", mean, mean - sd, mean + sd, len(x)))
+    return rows
+
+
+def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[dict]:
+    from evalkit.metrics import sca
+
+    gt_by_fp = {_floor_plan(x): x for x in layouts[GROUND_TRUTH]}
+    rows = []
+    for s, lays in layouts.items():
+        if s == GROUND_TRUTH:
+            continue
+        sub = [x for x in spread_subset(lays, opts.sca_layouts, opts.seed) if _floor_plan(x) in gt_by_fp]
+        if len({_floor_plan(x) for x in sub}) < opts.sca_folds:
+            continue
+        index, hashes = images.draw(s, sub)
+        real = [gt_by_fp[_floor_plan(x)] for x in sub]  # the ground truth of each set, as often
+        gt_index, gt_hashes = images.draw(GROUND_TRUTH, list({x.id: x for x in real}.values()))
+        where = {x.id: i for i, x in enumerate({x.id: x for x in real}.values())}
+        real_index = gt_index[[where[x.id] for x in real]]
+        key = hashlib.sha256(json.dumps([hashes, [gt_hashes[where[x.id]] for x in real], opts.sca_folds,
+                                         opts.sca_epochs, opts.sca_image_size, opts.seed, sca.VERSION]).encode()).hexdigest()
+        saved = metrics_dir(run) / "sca" / f"{safe_name(s)}.json"
+        result = None
+        if saved.exists():
+            data = json.loads(saved.read_text())
+            if data.get("key") == key:
+                result = data
+        if result is None:
+            t0 = time.perf_counter()
+            groups = [_floor_plan(x) for x in sub]
+            r = sca.scene_classification_accuracy(topdown.colorize(index), groups, topdown.colorize(real_index),
+                                                  groups, folds=opts.sca_folds, epochs=opts.sca_epochs,
+                                                  image_size=opts.sca_image_size, seed=opts.seed)  # fmt: skip
+            result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n}
+            with atomic_write(saved) as fh:
+                json.dump(result, fh, indent=2)
+            if progress:
+                print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds in {time.perf_counter() - t0:.1f} s",
+                      flush=True)  # fmt: skip
+        rows.append(_row(s, "sca", result["accuracy"], result["low"], result["high"], result["n"]))
+    return rows
+
+
+def format_table(table: pd.DataFrame) -> str:
+    lines = [f"{'source':<30}{'metric':<19}{'value':>10}{'80% interval':>24}{'n':>6}"]
+    for r in table.itertuples():
+        ci = "" if math.isnan(r.ci_low) else f"[{r.ci_low:.4g}, {r.ci_high:.4g}]"
+        lines.append(f"{r.source:<30}{r.metric:<19}{r.value:>10.4g}{ci:>24}{r.n:>6}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------- CLI
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("metrics", help="FID, KID, SCA, category KL and plausibility per source",
+                       description="The field's standard metrics for every source of a run folder, with "
+                       "intervals: writes RUN/metrics.csv and RUN/metrics/. Options come from the run's "
+                       "[metrics] config section.")  # fmt: skip
+    p.add_argument("run", type=Path)
+    p.add_argument("--inception", type=Path, help="the TorchScript Inception network (default: evalkit[metrics]'s)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_metrics)
+
+
+def _cmd_metrics(args: argparse.Namespace) -> int:
+    if not args.run.is_dir():
+        raise EvalkitError(f"{args.run}: no such run folder")
+    if args.inception is not None and not args.inception.is_file():
+        raise EvalkitError(f"--inception {args.inception}: no such file")
+    metrics_run(args.run, inception=args.inception, progress=not args.quiet)
+    sys.stdout.flush()
+    return 0

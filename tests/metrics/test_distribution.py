@@ -1,0 +1,76 @@
+"""FID and KID against direct computations on random features."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from evalkit.metrics import distribution
+
+
+def direct_fid(x: np.ndarray, y: np.ndarray) -> float:
+    """FID by eigendecompositions alone: tr (S1 S2)^½ = tr (S1^½ S2 S1^½)^½."""
+    m1, m2 = x.mean(0), y.mean(0)
+    s1, s2 = np.cov(x, rowvar=False), np.cov(y, rowvar=False)
+    w, v = np.linalg.eigh(s1)
+    r1 = (v * np.sqrt(np.clip(w, 0, None))) @ v.T
+    inner = np.linalg.eigvalsh(r1 @ s2 @ r1)
+    return float(((m1 - m2) ** 2).sum() + np.trace(s1) + np.trace(s2) - 2 * np.sqrt(np.clip(inner, 0, None)).sum())
+
+
+@pytest.fixture
+def feats():
+    rng = np.random.default_rng(0)
+    mix = rng.normal(size=(16, 16))
+    return rng.normal(size=(300, 16)) @ mix, rng.normal(size=(250, 16)) @ mix * 1.3 + 0.5
+
+
+def test_fid_of_a_set_with_itself_is_zero(feats):
+    x, _ = feats
+    assert distribution.fid(x, x) == pytest.approx(0.0, abs=1e-6)
+    assert distribution.fid(x[:10], x[:10]) == pytest.approx(0.0, abs=1e-6)  # fewer images than dimensions
+
+
+def test_fid_grows_with_a_shift_as_its_formula_says(feats):
+    x, _ = feats
+    values = [distribution.fid(x, x + delta) for delta in (0.0, 0.1, 0.5, 1.0)]
+    assert values == sorted(values)
+    # equal covariances: FID is the squared distance of the means, delta² per dimension
+    assert values[-1] == pytest.approx(16 * 1.0**2, rel=1e-6)
+
+
+def test_fid_matches_a_direct_numpy_computation(feats):
+    x, y = feats
+    assert distribution.fid(x, y) == pytest.approx(direct_fid(x, y), rel=1e-6)  # n > d: scipy sqrtm
+    s = distribution.fid_from_stats(*distribution.feature_stats(x), *distribution.feature_stats(y))
+    assert s == pytest.approx(direct_fid(x, y), rel=1e-6)
+
+
+def test_the_low_rank_identity_matches_with_fewer_images_than_dimensions():
+    rng = np.random.default_rng(1)
+    x, y = rng.normal(size=(12, 40)), rng.normal(size=(9, 40)) + 0.3
+    assert distribution.fid(x, y) == pytest.approx(direct_fid(x, y), rel=1e-6)
+
+
+def test_kid_is_the_unbiased_mmd_and_near_zero_for_one_distribution():
+    rng = np.random.default_rng(2)
+    x, y = rng.normal(size=(6, 5)), rng.normal(size=(7, 5)) + 1.0
+    k = lambda a, b: (a @ b / 5 + 1) ** 3  # noqa: E731
+    xx = np.mean([k(x[i], x[j]) for i in range(6) for j in range(6) if i != j])
+    yy = np.mean([k(y[i], y[j]) for i in range(7) for j in range(7) if i != j])
+    xy = np.mean([k(a, b) for a in x for b in y])
+    assert distribution.mmd2_unbiased(x, y) == pytest.approx(xx + yy - 2 * xy, rel=1e-9)
+    a, b = rng.normal(size=(400, 8)), rng.normal(size=(400, 8))
+    mean, sd, size = distribution.kid(a, b, subsets=50, subset_size=100, rng=np.random.default_rng(0))
+    assert size == 100 and abs(mean) < 2 * sd
+    far, _, _ = distribution.kid(a, b + 1.0, subsets=50, subset_size=100, rng=np.random.default_rng(0))
+    assert far > 10 * sd
+
+
+def test_the_fid_interval_brackets_the_value_for_a_shifted_set():
+    rng = np.random.default_rng(3)
+    groups = [f"fp{i}" for i in range(40)]
+    x, y = rng.normal(size=(40, 8)), rng.normal(size=(40, 8)) + 1.0
+    value, low, high = distribution.fid_interval(x, y, groups, groups, replicates=200, rng=np.random.default_rng(0))
+    assert low < value < high and value == pytest.approx(distribution.fid(x, y))
+    assert low > 4  # the shift alone is 8

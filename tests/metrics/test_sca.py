@@ -1,0 +1,41 @@
+"""Scene classification accuracy: a split by floor plan, separable and inseparable sets, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evalkit.metrics import sca
+
+
+def images(n: int, level: int, rng: np.random.Generator) -> np.ndarray:
+    base = rng.integers(0, 256, size=(n, 16, 16, 3))
+    return np.clip(base // 2 + level, 0, 255).astype(np.uint8)
+
+
+def test_folds_keep_each_floor_plan_on_one_side():
+    groups = [f"fp{i % 7}" for i in range(28)]
+    fold = sca.fold_of(groups, 5, seed=3)
+    assert set(fold) == set(groups) and set(fold.values()) == set(range(5))
+    assert sca.fold_of(groups, 5, seed=3) == fold
+
+
+def test_separable_sets_score_high_and_one_distribution_near_half():
+    rng = np.random.default_rng(0)
+    groups = [f"fp{i // 4}" for i in range(40)]
+    real = images(40, 0, rng)
+    easy = sca.scene_classification_accuracy(images(40, 128, rng), groups, real, groups, folds=5, epochs=6,
+                                             image_size=16, seed=0)  # fmt: skip
+    assert easy.accuracy > 0.9 and len(easy.folds) == 5 and easy.n == 40
+    same = sca.scene_classification_accuracy(images(40, 0, rng), groups, real, groups, folds=5, epochs=6,
+                                             image_size=16, seed=0)  # fmt: skip
+    assert 0.25 < same.accuracy < 0.75
+    assert same.low <= same.accuracy <= same.high
+
+
+def test_the_same_seed_gives_the_same_accuracy():
+    rng = np.random.default_rng(1)
+    groups = [f"fp{i // 2}" for i in range(20)]
+    a, b = images(20, 40, rng), images(20, 0, rng)
+    r1 = sca.scene_classification_accuracy(a, groups, b, groups, folds=5, epochs=2, image_size=16, seed=4)
+    r2 = sca.scene_classification_accuracy(a, groups, b, groups, folds=5, epochs=2, image_size=16, seed=4)
+    assert r1.folds == r2.folds
