@@ -36,7 +36,7 @@ KEYS: tuple[Key, ...] = (
     Key("sca_image_size", int, 64, "side of the images the scene classifier sees", 16),
     Key("sca_epochs", int, 8, "training epochs of the scene classifier per fold", 1),
     Key("person_radius", float, 0.2, "metres by which furniture is dilated for navigability", 0.0),
-    Key("cell", float, 0.05, "raster cell of the plausibility metrics, metres", 0.005),
+    Key("cell", float, 0.1, "raster cell of the plausibility metrics, metres", 0.005),
     Key("window_depth", float, 0.5, "depth of the floor in front of a window that should stay clear, metres", 0.0),
 )
 
@@ -57,7 +57,7 @@ class MetricsOptions:
     sca_image_size: int = 64
     sca_epochs: int = 8
     person_radius: float = 0.2
-    cell: float = 0.05
+    cell: float = 0.1
     window_depth: float = 0.5
 
     def to_json(self) -> dict[str, Any]:

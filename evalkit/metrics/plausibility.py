@@ -41,7 +41,7 @@ COLUMNS = ("navigability", "access_reachable", "door_blocked", "window_blocked",
 @dataclass(frozen=True)
 class PlausibilityConfig:
     person_radius: float = 0.2  # metres by which furniture grows for navigability
-    cell: float = 0.05  # raster cell, metres
+    cell: float = 0.1  # raster cell, metres (a person is 4 cells across)
     window_depth: float = 0.5  # floor in front of a window that should stay clear, metres
 
 

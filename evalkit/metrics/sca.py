@@ -20,7 +20,8 @@ VERSION = 1  # of the classifier and its training: saved results from another ve
 
 
 class SceneClassifier(nn.Module):
-    """Three conv blocks (no batch norm: the same function in training and test) and a linear read-out: (B, 3, S, S) in [0, 1] -> (B,) logits (1 = generated)."""
+    """Three conv blocks (no batch norm: the same function in training and test) and a linear
+    read-out: (B, 3, S, S) in [0, 1] -> (B,) logits (1 = generated)."""
 
     def __init__(self, width: int = 16):
         super().__init__()

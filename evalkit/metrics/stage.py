@@ -346,8 +346,9 @@ def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[d
         gt_index, gt_hashes = images.draw(GROUND_TRUTH, list({x.id: x for x in real}.values()))
         where = {x.id: i for i, x in enumerate({x.id: x for x in real}.values())}
         real_index = gt_index[[where[x.id] for x in real]]
-        key = hashlib.sha256(json.dumps([hashes, [gt_hashes[where[x.id]] for x in real], opts.sca_folds,
-                                         opts.sca_epochs, opts.sca_image_size, opts.seed, sca.VERSION]).encode()).hexdigest()
+        inputs = [hashes, [gt_hashes[where[x.id]] for x in real], opts.sca_folds, opts.sca_epochs,
+                  opts.sca_image_size, opts.seed, sca.VERSION]
+        key = hashlib.sha256(json.dumps(inputs).encode()).hexdigest()
         saved = metrics_dir(run) / "sca" / f"{safe_name(s)}.json"
         result = None
         if saved.exists():

@@ -17,8 +17,11 @@ def room(*objects: Object, id: str = "room") -> Layout:
     return Layout(id, "bedroom", FloorPlan.rectangle(4, 4), (DOOR, *objects))
 
 
-def evaluate(*layouts: Layout) -> dict:
-    return plausibility.evaluate(list(layouts))
+FINE = plausibility.PlausibilityConfig(cell=0.05)  # the hand-worked values to a few per cent
+
+
+def evaluate(*layouts: Layout, cfg: plausibility.PlausibilityConfig = FINE) -> dict:
+    return plausibility.evaluate(list(layouts), cfg)
 
 
 def test_empty_room_is_fully_navigable_and_clear():
@@ -47,6 +50,8 @@ def test_a_bed_across_half_the_door_swing_blocks_half_of_it():
     assert v["door_blocked"][0] == pytest.approx(0.5, abs=0.03)
     assert v["opening_clearance"][0] == pytest.approx(0.5, abs=0.03)
     assert v["navigability"][0] == 1.0  # the rest of the floor is one piece with the doorway
+    coarse = evaluate(room(bed), cfg=plausibility.PlausibilityConfig())  # the default 0.1 m raster
+    assert coarse["door_blocked"][0] == pytest.approx(0.5, abs=0.08)
 
 
 def test_a_window_with_a_wardrobe_in_front_and_a_clear_door():
