@@ -124,7 +124,8 @@ def category_chart(freq: pd.DataFrame, out_dir: Path) -> dict[str, str]:
     return _save(fig, out_dir, "category_frequencies")
 
 
-def _interval_panel(ax, part: pd.DataFrame, order: list[str], xlabel: str, zero: float | None = None) -> None:
+def _interval_panel(ax, part: pd.DataFrame, order: list[str], xlabel: str, zero: float | None = None,
+                    gt_label: str = GROUND_TRUTH) -> None:  # fmt: skip
     """One metric per source: a dot with its interval, ground truth in grey."""
     part = part.set_index("source").reindex([s for s in order if s in set(part["source"])])
     y = np.arange(len(part))[::-1]
@@ -137,7 +138,7 @@ def _interval_panel(ax, part: pd.DataFrame, order: list[str], xlabel: str, zero:
                     ha="center", color="#5a6275")  # fmt: skip
     if zero is not None:
         ax.axvline(zero, color=GT_COLOR, ls="--", lw=1)
-    labels = [f"{s} (gt halves)" if s == GROUND_TRUTH else s for s in part.index]
+    labels = [gt_label if s == GROUND_TRUTH else s for s in part.index]
     ax.set_yticks(y, labels, fontsize=8)
     ax.set_xlabel(xlabel, fontsize=8)
     ax.grid(axis="x", alpha=0.3)
@@ -147,9 +148,11 @@ def fid_kid_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path) -> dic
     """FID and KID of each source against the ground truth, with their intervals."""
     fig, axes = plt.subplots(1, 2, figsize=(10, 0.42 * len(order) + 1.6), sharey=False)
     _interval_panel(axes[0], metrics[metrics["metric"] == "fid"], order,
-                    "FID vs ground truth (80 % bootstrap spread; lower is better)", zero=0.0)  # fmt: skip
+                    "FID vs ground truth (80 % bootstrap spread; lower is better)", zero=0.0,
+                    gt_label="ground truth, half vs half")  # fmt: skip
     _interval_panel(axes[1], metrics[metrics["metric"] == "kid"], order,
-                    "KID vs ground truth (mean ± sd over subsets)", zero=0.0)  # fmt: skip
+                    "KID vs ground truth (mean ± sd over subsets)", zero=0.0,
+                    gt_label="ground truth, half vs half")  # fmt: skip
     axes[1].set_yticklabels([])
     fig.tight_layout()
     return _save(fig, out_dir, "fid_kid")
