@@ -27,7 +27,7 @@ from evalkit.generator import checkpoint as ck
 from evalkit.generator.sampler import LayoutEnhancerSampler
 from evalkit.generator.train import LayoutData, evaluate
 from evalkit.layout import Layout
-from reports.tables import category_kl
+from evalkit.metrics import categories
 
 Z80 = 1.2815515655446004  # two-sided 80 % normal quantile
 BEDS = ("bed", "single_bed", "kids_bed")
@@ -41,6 +41,12 @@ def mean_ci(values: list[float]) -> str:
 
 def furniture(lays: list[Layout]) -> Counter:
     return Counter(o.category for lay in lays for o in lay.objects if not o.is_opening)
+
+
+def category_kl(truth: Counter, other: Counter) -> float:
+    """KL(truth || other) of two category counts, by evalkit's one definition."""
+    freq = [categories.frequencies([[c[k] for k in categories.FURNITURE]]) for c in (truth, other)]
+    return categories.kl_divergence(*freq)
 
 
 def timed(sampler, conditions, n: int, seed: int) -> tuple[float, list[Layout]]:

@@ -184,6 +184,7 @@ SECTION_MODULES = (
     "evalkit.render.batch",  # [render]
     "evalkit.pipeline",  # [pipeline]
     "study.config",  # [study]
+    "evalkit.metrics.options",  # [metrics]
 )
 
 
