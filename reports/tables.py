@@ -220,11 +220,9 @@ def read_metrics(run: RunFolder) -> pd.DataFrame | None:
     path = run.root / "metrics.csv"
     if not path.exists():
         return None
-    df = pd.read_csv(path)
-    missing = {"source", "metric", "value", "ci_low", "ci_high", "n"} - set(df.columns)
-    if missing:
-        raise EvalkitError(f"{path}: missing columns {', '.join(sorted(missing))}")
-    return df
+    kinds = {"source": "text", "metric": "text", "value": "float?", "ci_low": "float?", "ci_high": "float?",
+             "n": "int"}  # fmt: skip
+    return read_table(path, kinds, hint=f"written by `evalkit metrics {run.root}`")
 
 
 def metrics_by_source(metrics: pd.DataFrame) -> pd.DataFrame:

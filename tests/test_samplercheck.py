@@ -101,17 +101,18 @@ def _labelled_everywhere(run: Path, sources: set[str], methods: list[str]) -> No
             for v, lay in enumerate(read_layouts(path)):
                 assert (lay.meta["source"], lay.meta["variation"], lay.id) == (src, v, f"{path.stem}/{src}/{v:02d}")
     tables = run / "report" / "tables"
-    for name in ("ergo_by_source", "activities_by_source", "geometry_by_source", "category_stats"):
+    for name in ("ergo_study_sets", "ergo_all_layouts", "activities_by_source", "geometry_by_source", "category_stats",
+                 "metrics_by_source"):
         t = pd.read_csv(tables / f"{name}.csv", dtype=str, keep_default_na=False)
         assert sorted(t["source"]) == sorted(sources), name
     realism = pd.read_csv(tables / "realism.csv", dtype=str, keep_default_na=False)
     assert list(realism["method"]) == methods
     head = json.loads((run / "report" / "headline.json").read_text())
-    for key in ("mean_ergo", "with_intersection", "category_kl"):
+    for key in ("mean_ergo_study_sets", "mean_ergo_all_complete_layouts", "with_intersection", "category_kl"):
         assert set(head[key]) == sources, key
     assert set(head["realism"]) == set(methods)
     page = (run / "report" / "index.html").read_text()
-    assert all(f"mean ergo: {s}" in page for s in sources)
+    assert all(f"mean ergo, study sets: {s}" in page for s in sources)
 
 
 @pytest.mark.slow

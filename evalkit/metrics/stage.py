@@ -320,12 +320,16 @@ def _fid_kid(run, layouts, images: Images, opts: MetricsOptions, inception, want
             if "kid" in want:
                 rows.append(_row(s, "kid", *_percentile_row(kids), len(x)))
             continue
+        # too few images for a value (a tiny run): the row says so with NaN and its n, never a traceback
+        small = min(len(x), len(gt))
         if "fid" in want:
             value, lo, hi = distribution.fid_interval(x, gt, groups[s], groups[GROUND_TRUTH],
-                                                      replicates=opts.bootstrap, rng=rng)  # fmt: skip
+                                                      replicates=opts.bootstrap, rng=rng) \
+                if small >= 2 else (math.nan,) * 3  # fmt: skip
             rows.append(_row(s, "fid", value, lo, hi, len(x)))
         if "kid" in want:
-            mean, sd, _ = distribution.kid(x, gt, subsets=opts.kid_subsets, subset_size=opts.kid_subset_size, rng=rng)
+            mean, sd = distribution.kid(x, gt, subsets=opts.kid_subsets, subset_size=opts.kid_subset_size,
+                                        rng=rng)[:2] if small >= 4 else (math.nan, math.nan)  # fmt: skip
             rows.append(_row(s, "kid", mean, mean - sd, mean + sd, len(x)))
     return rows
 
@@ -339,7 +343,8 @@ def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[d
         if s == GROUND_TRUTH:
             continue
         sub = [x for x in spread_subset(lays, opts.sca_layouts, opts.seed) if _floor_plan(x) in gt_by_fp]
-        if len({_floor_plan(x) for x in sub}) < opts.sca_folds:
+        if len({_floor_plan(x) for x in sub}) < opts.sca_folds:  # fewer floor plans than folds: no split
+            rows.append(_row(s, "sca", math.nan, math.nan, math.nan, len(sub)))
             continue
         index, hashes = images.draw(s, sub)
         real = [gt_by_fp[_floor_plan(x)] for x in sub]  # the ground truth of each set, as often
