@@ -19,6 +19,7 @@ import importlib
 import json
 import math
 import sys
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,29 +29,16 @@ import numpy as np
 import torch
 
 from evalkit import geometry
+from evalkit.datasets.categories import ATISS_CLASSES
 from evalkit.errors import EvalkitError
 from evalkit.layout import CATEGORY_ID, Condition, FloorPlan, Layout, Object
 from evalkit.run import layout_id
 from evalkit.samplers import SamplerContext, variation_seed
 
-# ATISS class name -> evalkit category; one table for bedrooms, living rooms and dining rooms.
-# Names not listed (and "start"/"end") are not furniture and are dropped with a count in meta.
-CLASS_MAP: dict[str, str] = {
-    "double_bed": "bed", "single_bed": "single_bed", "kids_bed": "kids_bed",
-    "nightstand": "stand", "wardrobe": "wardrobe_cabinet", "cabinet": "dresser",
-    "children_cabinet": "children_cabinet", "bookshelf": "shelving", "shelf": "shelving",
-    "wine_cabinet": "shelving", "ceiling_lamp": "chandelier", "pendant_lamp": "chandelier",
-    "floor_lamp": "floor_lamp", "table_lamp": "indoor_lamp",
-    "chair": "chair", "dining_chair": "chair", "dressing_chair": "special_chair",
-    "chinese_chair": "special_chair", "armchair": "armchair", "lounge_chair": "lounge_chair",
-    "stool": "ottoman", "footstool": "ottoman", "barstool": "barstool",
-    "coffee_table": "coffee_table", "desk": "desk", "dressing_table": "dressing_table", "table": "table",
-    "dining_table": "table", "corner_side_table": "side_table", "round_end_table": "side_table",
-    "console_table": "sideboard", "tv_stand": "tv_stand",
-    "sofa": "sofa", "multi_seat_sofa": "sofa", "loveseat_sofa": "sofa", "lazy_sofa": "sofa",
-    "chaise_longue_sofa": "sofa", "l_shaped_sofa": "shaped_sofa",
-    "door": "door", "window": "window",
-}  # fmt: skip
+# ATISS class name -> evalkit category: the table the 3D-FRONT reader uses too, so ground truth and
+# ATISS count categories alike. Names not listed (and "start"/"end") are not furniture and are
+# dropped with a count in meta.
+CLASS_MAP = ATISS_CLASSES
 # our category -> the ATISS class that stands for it when we hand ATISS doors and windows
 _TO_ATISS = {"door": "door", "window": "window"}
 
@@ -58,6 +46,8 @@ MASK_EXTENT = 3.1  # metres either side of the floor-plan centre
 MASK_RENDER = 256
 MASK_SIZE = 64
 DEFAULT_HEIGHT = {"door": 2.1, "window": 1.2}
+START_ROWS = 1  # ATISS puts its start token first in every output
+BOX_KEYS = ("class_labels", "translations", "sizes", "angles")
 
 
 @dataclass(frozen=True)
@@ -160,26 +150,31 @@ class BoxCodec:
         """The class name of every box (arg-max of the one-hot labels)."""
         return [self.classes[i] for i in boxes["class_labels"][0].argmax(-1).tolist()]
 
-    def span(self, boxes: Mapping[str, torch.Tensor]) -> tuple[int, int]:
-        """Rows holding objects: after a leading start token, before a trailing end token; an output
-        that stopped at ``max_boxes`` has no end token and loses nothing from its end."""
-        names = self.names(boxes)
-        first = 1 if names and names[0] == "start" else 0
-        stop = len(names) - 1 if len(names) > first and names[-1] == "end" else len(names)
-        return first, stop
+    def is_end(self, boxes: Mapping[str, torch.Tensor], row: int) -> bool:
+        """Whether ``row`` is ATISS's end token (its last class, which ATISS tests for)."""
+        return bool(boxes["class_labels"][0, row, self.n_classes - 1] == 1)
 
-    def decode(self, boxes: Mapping[str, torch.Tensor], plan: FloorPlan, *, skip: int = 0) -> tuple[list, list[str]]:
-        """Objects from ATISS output boxes, after the start token and ``skip`` given boxes; a trailing
-        end token is dropped, and nothing else (ATISS may stop at ``max_boxes`` without one).
+    def new_rows(self, boxes: Mapping[str, torch.Tensor], given: int) -> range:
+        """The rows ATISS added to ``given`` boxes: ``generate_boxes`` and ``complete_scene`` both
+        return the start row, then the given boxes, then what they decoded; a trailing end token is
+        not an object, and an output that stopped at ``max_boxes`` has none and loses nothing."""
+        length = boxes["class_labels"].shape[1]
+        if length < START_ROWS + given:
+            raise EvalkitError(f"ATISS returned {length} rows for {given} given boxes and its start row")
+        stop = length - 1 if length > START_ROWS + given and self.is_end(boxes, length - 1) else length
+        return range(START_ROWS + given, stop)
+
+    def decode(self, boxes: Mapping[str, torch.Tensor], plan: FloorPlan,
+               rows: Sequence[int] | None = None) -> tuple[list[Object], list[str]]:  # fmt: skip
+        """Objects from the ``rows`` of ATISS boxes (default: every row, as :meth:`encode` makes them).
         Returns the objects and the ATISS class names that have no evalkit category."""
         cx, cy = floor_centre(plan)
-        first, stop = self.span(boxes)
         names = self.names(boxes)
         trans = _denorm(boxes["translations"][0].detach().cpu().double().numpy(), self.t_lo, self.t_hi)
         sizes = _denorm(boxes["sizes"][0].detach().cpu().double().numpy(), self.s_lo, self.s_hi)
         angles = _denorm(boxes["angles"][0].detach().cpu().double().numpy(), self.a_lo, self.a_hi)
         objs, unknown = [], []
-        for i in range(first + skip, stop):
+        for i in range(len(names)) if rows is None else rows:
             cat = CLASS_MAP.get(names[i])
             if cat is None or cat not in CATEGORY_ID:
                 unknown.append(names[i])
@@ -243,34 +238,38 @@ class AtissSampler:
         mask = room_mask(cond.floor_plan).to(self.device)
         with_openings = self.codec.conditions_on_openings
         given = list(cond.fixed) if with_openings else []
-        # the boxes ATISS continues from: the given doors and windows, then what it has made so far
-        prefix = self.codec.encode(given, cond.floor_plan) if given else None
-        n_prefix = len(given)
-        resampled = 0
+        # the boxes ATISS continues from: the given doors and windows, then what it has kept so far
+        prefix = self.codec.encode(given, cond.floor_plan)
+        kept: list[int] = []  # rows of `prefix` that are ATISS's objects
+        budget = self.max_boxes  # objects ATISS may still add to this layout
+        resampled, dropped = 0, Counter()
         with torch.no_grad():
             for _attempt in range(self.max_attempts):
-                if prefix is not None:
+                if budget <= 0:
+                    break
+                n_given = prefix["class_labels"].shape[1]
+                if n_given:
                     boxes = {k: t.to(self.device) for k, t in prefix.items()}
-                    out = self.network.complete_scene(boxes, mask, max_boxes=self.max_boxes, device=self.device)
+                    out = self.network.complete_scene(boxes, mask, max_boxes=budget, device=self.device)
                 else:
-                    out = self.network.generate_boxes(mask, max_boxes=self.max_boxes, device=self.device)
-                first, stop = self.codec.span(out)
+                    out = self.network.generate_boxes(mask, max_boxes=budget, device=self.device)
+                new = list(self.codec.new_rows(out, n_given))[:budget]
                 names = self.codec.names(out)
-                new = list(range(first + n_prefix, stop))
                 # a door or window the model adds is dropped and sampling goes on from before it
                 cut = next((k for k, i in enumerate(new) if CLASS_MAP.get(names[i]) in ("door", "window")), None)
                 keep = new if cut is None else new[:cut]
-                rows = slice(first, first + n_prefix + len(keep))
-                keys = ("class_labels", "translations", "sizes", "angles")
-                prefix = {k: out[k][:, rows].detach().cpu() for k in keys}
-                n_prefix += len(keep)
+                rows = list(range(START_ROWS, START_ROWS + n_given)) + keep
+                prefix = {k: out[k][:, rows].detach().cpu() for k in BOX_KEYS}
+                kept += range(n_given, n_given + len(keep))
+                budget -= len(keep)
                 if cut is None:
                     break
                 resampled += 1
-        objs, unknown = self.codec.decode(prefix, cond.floor_plan, skip=len(given)) if prefix else ([], [])
+        objs, unknown = self.codec.decode(prefix, cond.floor_plan, kept)
+        dropped.update(unknown)
         meta = {"source": self.name, "floor_plan_id": cond.id, "variation": v, "seed": s,
                 "conditioning": "doors_windows+mask" if with_openings else "mask", "resampled_openings": resampled,
-                "dropped_classes": sorted(set(unknown))}  # fmt: skip
+                "dropped_classes": dict(sorted(dropped.items()))}  # fmt: skip
         return Layout(layout_id(cond.id, self.name, v), cond.room_type, cond.floor_plan,
                       tuple(cond.fixed) + tuple(objs), meta)  # fmt: skip
 

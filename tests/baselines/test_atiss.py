@@ -60,18 +60,22 @@ class Net(torch.nn.Module):
     def _cat(self, *parts):
         return {k: torch.cat([p[k] for p in parts], dim=1) for k in parts[0]}
 
+    def _decoded(self, max_boxes):
+        # like ATISS: at most max_boxes decoding steps, the last of them possibly the end token
+        return self._boxes(self._script()[:max_boxes])
+
     def generate_boxes(self, room_mask, max_boxes=32, device="cpu"):
         assert room_mask.shape == (1, 1, 64, 64) and not torch.is_grad_enabled()
-        CALLS.append(("generate_boxes", None, room_mask.clone()))
+        CALLS.append(("generate_boxes", None, room_mask.clone(), max_boxes))
         start = self._boxes([(self.n_classes - 2, [0, 0, 0], [0, 0, 0], 0.0)])
-        return self._cat(start, self._boxes(self._script()))
+        return self._cat(start, self._decoded(max_boxes))
 
     def complete_scene(self, boxes, room_mask, max_boxes=100, device="cpu"):
         assert room_mask.shape == (1, 1, 64, 64) and not torch.is_grad_enabled()
         assert boxes["class_labels"].shape[-1] == self.n_classes and boxes["angles"].shape[-1] == 1
-        CALLS.append(("complete_scene", {k: v.clone() for k, v in boxes.items()}, room_mask.clone()))
+        CALLS.append(("complete_scene", {k: v.clone() for k, v in boxes.items()}, room_mask.clone(), max_boxes))
         start = self._boxes([(self.n_classes - 2, [0, 0, 0], [0, 0, 0], 0.0)])
-        return self._cat(start, boxes, self._boxes(self._script()))
+        return self._cat(start, boxes, self._decoded(max_boxes))
 
 def build_network(input_dims, n_classes, config, weight_file=None, device="cpu"):
     assert input_dims == n_classes + 7, (input_dims, n_classes)
@@ -164,6 +168,48 @@ def test_doors_and_windows_condition_through_complete_scene_and_added_ones_are_r
     assert mod.CALLS[1][1]["class_labels"].shape[1] == 3
     assert [o.category for o in lay.objects] == ["door", "window", "wardrobe_cabinet", "wardrobe_cabinet"]
     assert lay.objects[:2] == (door, window)
+
+
+def test_max_boxes_is_a_budget_per_layout_when_openings_are_cut(tmp_path, checkout):
+    classes = BEDROOM + ["door", "window"]
+    wardrobe = (classes.index("wardrobe"), [0.1, 0.2, 0.3], [0.2, 0.5, 0.1], 0.0)
+    window = (classes.index("window"), [0.5, 0.5, 0.5], [0.1, 0.1, 0.1], 0.0)
+    # every call adds a wardrobe, then a window (cut), then more wardrobes
+    f = make_files(tmp_path, classes, [[wardrobe, window, wardrobe, wardrobe]])
+    s = atiss.AtissSampler(f["config"], f["weights"], f["stats"], atiss=str(checkout), max_boxes=4)
+    door = Object("door", 2.0, 0.5, 0.9, 0.1, FACE_LEFT, h=2.1)
+    mod = sys.modules["scene_synthesis.networks"]
+    mod.CALLS.clear()
+    [[lay]] = s.sample([Condition("r", "bedroom", FloorPlan.rectangle(4, 4), (door,))], 1, seed=0)
+    # the remaining budget goes to each call: 4 objects in all, however often a window is cut
+    assert [c[3] for c in mod.CALLS] == [4, 3, 2, 1]
+    assert [o.category for o in lay.objects] == ["door"] + ["wardrobe_cabinet"] * 4
+    assert lay.meta["resampled_openings"] == 3
+    # each call continues from the door and the wardrobes kept so far
+    assert [c[1]["class_labels"].shape[1] for c in mod.CALLS] == [1, 2, 3, 4]
+
+
+def test_max_boxes_bounds_a_layout_without_opening_classes(tmp_path, checkout):
+    chair = (BEDROOM.index("chair"), [0, -1, 0], [0, 0, 0], 0.0)
+    f = make_files(tmp_path, BEDROOM, [[chair] * 40])
+    s = atiss.AtissSampler(f["config"], f["weights"], f["stats"], atiss=str(checkout), max_boxes=32)
+    mod = sys.modules["scene_synthesis.networks"]
+    mod.CALLS.clear()
+    [[lay]] = s.sample([Condition("r", "bedroom", FloorPlan.rectangle(4, 4), ())], 1, seed=0)
+    assert [(c[0], c[3]) for c in mod.CALLS] == [("generate_boxes", 32)]
+    assert len(lay.objects) == 32  # no end token: nothing is lost from the end either
+
+
+def test_dropped_classes_are_counted(tmp_path, checkout):
+    classes = BEDROOM + ["plant"]
+    plant = (classes.index("plant"), [0, 0, 0], [0, 0, 0], 0.0)
+    chair = (classes.index("chair"), [0, -1, 0], [0, 0, 0], 0.0)
+    end = (len(classes) + 1, [0, 0, 0], [0, 0, 0], 0.0)
+    f = make_files(tmp_path, classes, [[plant, chair, plant, end]])
+    s = atiss.AtissSampler(f["config"], f["weights"], f["stats"], atiss=str(checkout))
+    [[lay]] = s.sample([Condition("r", "bedroom", FloorPlan.rectangle(4, 4), ())], 1, seed=0)
+    assert [o.category for o in lay.objects] == ["chair"]
+    assert lay.meta["dropped_classes"] == {"plant": 2}
 
 
 def test_round_trip_layout_to_boxes_and_back_is_identity():
