@@ -1,8 +1,12 @@
 """Reader for 3D-FRONT houses with 3D-FUTURE model info: one evalkit layout per room of a type.
 
 A room becomes a floor plan (the outline of its ``Floor`` meshes), its furniture (3D-FUTURE models
-placed by the room's children, categories grouped by :data:`CATEGORY_MAP`) and the house's doors
-and windows that lie on one of its walls; the room is centred on its floor-plan bounding box.
+placed by the room's children, categories from :mod:`evalkit.datasets.categories`) and the house's
+doors and windows that lie on one of its walls.  Rooms, boxes and the room frame are ATISS's: a box
+is measured on its model's ``raw_model.obj`` (the house's ``bbox``/``size`` only where the model is
+missing), the room is centred on the bounding box of all its ``Floor`` mesh vertices, one room per
+instance id (the first in sorted file order), and ``selection="atiss"`` applies ATISS's own room
+selection (:mod:`evalkit.datasets.atiss_selection`).
 Facts about the formats: shared/FORMATS.md §1-§3.
 
 Coordinates. 3D-FRONT is y-up with the floor in (X, Z); evalkit's floor plane is (x, y) := (X, Z).
@@ -32,69 +36,15 @@ from typing import Any
 
 import numpy as np
 
+from evalkit.datasets import atiss_selection
+from evalkit.datasets.categories import atiss_label, evalkit_category
 from evalkit.errors import EvalkitError, InputError
-from evalkit.layout import CATEGORY_ID, FloorPlan, Layout, Object
+from evalkit.layout import FloorPlan, Layout, Object
 
 logger = logging.getLogger(__name__)
 
 # ----------------------------------------------------------------------------------------------
 # Tables
-
-# 3D-FUTURE fine category (model_info.json "category", normalised by normalize_category: lower
-# case, " / " between the parts of a slashed name) -> evalkit category.  Absent = dropped.
-# Judgement calls: Nightstand is "stand" (the only 3D-FUTURE category that fits it; the augmentation
-# puts lamps on stands and side tables) and small end tables are "side_table"; Bunk Bed is a
-# kids_bed; Wine Cabinet is tall display storage, "shelving"; Wall Lamp has no floor footprint and
-# is dropped.
-CATEGORY_MAP: dict[str, str] = {
-    # beds
-    "king-size bed": "bed",
-    "double bed": "bed",
-    "bed frame": "bed",
-    "single bed": "single_bed",
-    "kids bed": "kids_bed",
-    "bunk bed": "kids_bed",
-    # sofas
-    "three-seat / multi-seat sofa": "sofa",
-    "three-seat / multi-person sofa": "sofa",
-    "loveseat sofa": "sofa",
-    "lazy sofa": "sofa",
-    "chaise longue sofa": "sofa",
-    "l-shaped sofa": "shaped_sofa",
-    "u-shaped sofa": "shaped_sofa",
-    # tables
-    "dining table": "table",
-    "desk": "desk",
-    "coffee table": "coffee_table",
-    "tea table": "coffee_table",
-    "corner / side table": "side_table",
-    "round end table": "side_table",
-    "nightstand": "stand",
-    "dressing table": "dressing_table",
-    # storage
-    "wardrobe": "wardrobe_cabinet",
-    "children cabinet": "children_cabinet",
-    "drawer chest / corner cabinet": "dresser",
-    "sideboard / side cabinet / console table": "sideboard",
-    "bookcase / jewelry armoire": "shelving",
-    "shelf": "shelving",
-    "wine cabinet": "shelving",
-    "tv stand": "tv_stand",
-    # seats
-    "dining chair": "chair",
-    "dressing chair": "chair",
-    "lounge chair / cafe chair / office chair": "lounge_chair",
-    "armchair": "armchair",
-    "classic chinese chair": "special_chair",
-    "hanging chair": "special_chair",
-    "barstool": "barstool",
-    "footstool / sofastool / bed end stool / stool": "ottoman",
-    # lights
-    "floor lamp": "floor_lamp",
-    "table lamp": "indoor_lamp",
-    "pendant lamp": "chandelier",
-    "ceiling lamp": "chandelier",
-}
 
 # evalkit room type -> substring of the 3D-FRONT room "type" (case-insensitive), ATISS's rule:
 # bedroom = Bedroom, MasterBedroom, SecondBedroom; livingroom = LivingRoom, LivingDiningRoom;
@@ -107,6 +57,7 @@ SPLITS = ("train", "val", "test")
 
 # Tolerances (metres unless said otherwise).
 SNAP = 1e-3  # floor vertices are snapped to this grid before the outline is traced
+BRIDGE_WIDTH = 0.01  # floor pieces that do not touch along an edge are joined by a corridor this wide
 COLLINEAR_TOL = 1.0e-3  # a floor vertex this close to the line through its neighbours is dropped
 OPENING_DISTANCE = 0.3  # an opening's centre at most this far from a wall edge's line ...
 OPENING_ANGLE = math.radians(10)  # ... with its long axis this parallel to the edge ...
@@ -115,21 +66,11 @@ OPENING_MIN_DEPTH = 0.05  # thickness given to a (near-)flat opening
 MAX_EXTENT = 20.0  # a model extent above this is implausible (not metres): try the next source
 MAX_NOTES = 50  # examples kept in ReadStats.notes
 
-for _key, _cat in CATEGORY_MAP.items():  # the table is written in normalised form
-    assert _cat in CATEGORY_ID and _cat not in ("room", "door", "window"), _cat
 
-
-def normalize_category(name: str) -> str:
-    """``"Corner/Side Table"`` -> ``"corner / side table"``: lower case, single spaces, ``" / "``."""
-    return " / ".join(" ".join(part.split()) for part in name.lower().split("/"))
-
-
-assert all(normalize_category(k) == k for k in CATEGORY_MAP)
-
-
-def map_category(name: str | None) -> str | None:
-    """The evalkit category of a 3D-FUTURE fine category, or ``None`` (dropped)."""
-    return None if name is None else CATEGORY_MAP.get(normalize_category(name))
+def map_category(name: str | None, room_type: str | None = None) -> str | None:
+    """The evalkit category of a 3D-FUTURE fine category (in a room of ``room_type``), or ``None``
+    (dropped): :func:`evalkit.datasets.categories.evalkit_category`."""
+    return evalkit_category(name, room_type)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -155,9 +96,12 @@ class ModelInfo:
 @dataclass
 class ReadStats:
     """What a read kept and dropped.  ``dropped``: objects by reason (``invalid``, ``missing_ref``,
-    ``unknown_model``, ``unknown_category``, ``no_size``, ``bad_rotation``, ``bad_opening``);
-    ``skipped``: rooms by reason (``no_floor``, ``bad_floor``, ``max_objects``, ``not_in_splits``,
-    ``other_split``); ``notes``: the first few cases as ``file: room: reason`` lines."""
+    ``unknown_model``, ``unknown_category``, ``no_size``, ``bad_rotation``, ``bad_scale``,
+    ``bad_opening``); ``skipped``: rooms by reason (``duplicate_instance``, ``no_floor``,
+    ``bad_floor``, ``max_objects``, ``not_in_splits``, ``other_split``, and with ATISS's selection
+    ``atiss:<rule>`` for each rule of :data:`evalkit.datasets.atiss_selection.REASONS` and
+    ``atiss:unknown_model``/``atiss:no_size`` where ATISS itself could not read the room);
+    ``notes``: the first few cases as ``file: room: reason`` lines."""
 
     houses: int = 0
     rooms: int = 0  # rooms of the requested type
@@ -310,90 +254,62 @@ class FloorError(ValueError):
 
 
 def floor_outline(triangles: np.ndarray) -> tuple[list[tuple[float, float]], int]:
-    """Outline of a union of floor triangles ``(T, 3, 2)`` (evalkit x, y): the counter-clockwise
-    boundary loop of largest area, collinear vertices dropped, and how many other loops (holes,
-    separate pieces) there were.  Raises :class:`FloorError` when the boundary is not simple.
+    """Outline of a union of floor triangles ``(T, 3, 2)`` (evalkit x, y), counter-clockwise,
+    collinear vertices dropped, and how many holes and extra pieces it had.  Every piece is kept:
+    pieces that share no edge (apart, or touching at a corner) are joined by a corridor
+    :data:`BRIDGE_WIDTH` wide along their shortest gap, so the floor plan stays one simple polygon;
+    holes are filled.  Raises :class:`FloorError` when the triangles have no area.
 
-    Vertices are snapped to :data:`SNAP`, so shared corners match exactly and orientation tests are
-    integer arithmetic.  An edge used by two triangles (in opposite directions once every triangle
-    is counter-clockwise) is interior; the rest is boundary.  A vertex in the middle of another
-    triangle's edge (a T-junction between two floor meshes) splits that edge first.
+    Vertices are snapped to :data:`SNAP` first, so shared corners match exactly and a vertex a
+    fraction of a millimetre off another mesh's edge (a T-junction) joins it.
     """
-    keys = np.rint(np.asarray(triangles, dtype=np.float64) / SNAP).astype(np.int64).tolist()
-    seen: set[frozenset] = set()
-    count: Counter = Counter()
-    for tri in keys:
-        a, b, c = (tuple(p) for p in tri)
-        cross = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
-        if cross == 0:
-            continue  # degenerate
-        if cross < 0:
-            b, c = c, b
-        k = frozenset((a, b, c))
-        if k in seen:
-            continue  # the same triangle twice (a duplicated mesh)
-        seen.add(k)
-        for e in ((a, b), (b, c), (c, a)):
-            count[e] += 1
+    from shapely import ops
+    from shapely.geometry import LineString, Polygon
 
-    def boundary(cnt: Counter) -> list[tuple]:
-        out = []
-        for (p, q), n in cnt.items():
-            m = n - cnt.get((q, p), 0)
-            out.extend([(p, q)] * max(m, 0))
-        return out
-
-    edges = boundary(count)
-    # Split unmatched edges at unmatched edges' end points that lie inside them (T-junctions).
-    points = {p for e in edges for p in e}
-    split: Counter = Counter()
-    for p, q in edges:
-        dx, dy = q[0] - p[0], q[1] - p[1]
-        ll = dx * dx + dy * dy
-        inner = [r for r in points
-                 if (r[0] - p[0]) * dy - (r[1] - p[1]) * dx == 0
-                 and 0 < (r[0] - p[0]) * dx + (r[1] - p[1]) * dy < ll]  # fmt: skip
-        inner.sort(key=lambda r: (r[0] - p[0]) * dx + (r[1] - p[1]) * dy)
-        chain = [p, *inner, q]
-        for s, t in zip(chain, chain[1:], strict=False):
-            split[(s, t)] += 1
-    edges = boundary(split)
-    if not edges:
+    keys = np.rint(np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 2) / SNAP)
+    a, b, c = keys[:, 0], keys[:, 1], keys[:, 2]
+    cross = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    polys = [Polygon(t) for t in keys[cross != 0]]
+    if not polys:
         raise FloorError("the floor has no area")
-
-    nxt: dict[tuple, tuple] = {}
-    for p, q in edges:
-        if p in nxt:
-            raise FloorError(f"the floor boundary touches itself at ({p[0] * SNAP:g}, {p[1] * SNAP:g})")
-        nxt[p] = q
-    loops: list[list[tuple]] = []
-    todo = set(nxt)
-    while todo:
-        start = min(todo)
-        loop = [start]
-        todo.discard(start)
-        p = nxt[start]
-        while p != start:
-            if p not in todo:
-                raise FloorError("the floor boundary is not closed")
-            loop.append(p)
-            todo.discard(p)
-            p = nxt[p]
-        loops.append(loop)
-
-    def area2(loop: list[tuple]) -> int:
-        return sum(loop[i - 1][0] * loop[i][1] - loop[i][0] * loop[i - 1][1] for i in range(len(loop)))
-
-    best = max(loops, key=area2)
-    if area2(best) <= 0:
-        raise FloorError("the floor has no outer boundary")
-    verts = _drop_collinear(best)
+    union = ops.unary_union(polys)
+    pieces = sorted((g for g in getattr(union, "geoms", [union]) if isinstance(g, Polygon) and g.area > 0),
+                    key=lambda g: -g.area)  # fmt: skip
+    if not pieces:
+        raise FloorError("the floor has no area")
+    extra = sum(len(p.interiors) for p in pieces) + len(pieces) - 1
+    width = BRIDGE_WIDTH / SNAP
+    main, rest = Polygon(pieces[0].exterior), [Polygon(p.exterior) for p in pieces[1:]]
+    for _ in range(2 * len(pieces)):
+        if not rest:
+            break
+        k = min(range(len(rest)), key=lambda i: main.distance(rest[i]))
+        piece = rest.pop(k)
+        p, q = ops.nearest_points(main, piece)
+        # square caps reach width/2 into both pieces, so the corridor overlaps them
+        bridge = (p.buffer(width / 2, cap_style="square") if p.distance(q) < 1e-9
+                  else LineString([p, q]).buffer(width / 2, cap_style="square"))  # fmt: skip
+        joined = ops.unary_union([main, piece, bridge])
+        parts = sorted(getattr(joined, "geoms", [joined]), key=lambda g: -g.area)
+        main = Polygon(parts[0].exterior)
+        rest += [Polygon(g.exterior) for g in parts[1:]]  # only where the corridor failed to join them
+    if rest:
+        raise FloorError("the floor's pieces could not be joined")
+    loop: list[tuple[int, int]] = []
+    for x, y in np.rint(np.asarray(main.exterior.coords)[:-1]).astype(np.int64).tolist():
+        if not loop or loop[-1] != (x, y):
+            loop.append((x, y))
+    while len(loop) > 1 and loop[0] == loop[-1]:
+        loop.pop()
+    if sum(loop[i - 1][0] * loop[i][1] - loop[i][0] * loop[i - 1][1] for i in range(len(loop))) < 0:
+        loop.reverse()
+    verts = _drop_collinear(loop)
     if len(verts) < 3:
         raise FloorError("the floor outline is degenerate")
     start = min(range(len(verts)), key=lambda i: (verts[i][1], verts[i][0]))
     verts = verts[start:] + verts[:start]
     per_m = round(1 / SNAP)  # integer division by it rounds correctly: 3500 / 1000 == 3.5
-    return [(p[0] / per_m, p[1] / per_m) for p in verts], len(loops) - 1
+    return [(p[0] / per_m, p[1] / per_m) for p in verts], extra
 
 
 def _drop_collinear(loop: list[tuple]) -> list[tuple]:
@@ -558,43 +474,72 @@ def _mesh_arrays(mesh: dict, path: Path, fld: str) -> tuple[np.ndarray, np.ndarr
     return xyz, faces
 
 
-class _Reader:
-    """State shared across the houses of one read: model info, .obj bounds cache, statistics."""
+@dataclass(frozen=True)
+class _Child:
+    """A furniture child of a room as both evalkit and ATISS's rules see it."""
 
-    def __init__(self, model_info: Mapping[str, ModelInfo], future_dir: Path | None, stats: ReadStats):
+    obj: Object | None  # None: evalkit drops it (counted), though ATISS still counts its box
+    box: atiss_selection.Box | None  # None: ATISS could not place it (no model info or geometry)
+    scale: tuple[float, float, float]
+    problem: str | None = None  # why box is None: "unknown_model" or "no_size"
+
+
+class _Reader:
+    """State shared across the houses of one read: model info, model bounds cache, the instance ids
+    claimed so far, the room selection, statistics."""
+
+    def __init__(self, model_info: Mapping[str, ModelInfo], future_dir: Path | None, stats: ReadStats,
+                 selection: atiss_selection.Selection | None = None):  # fmt: skip
         self.model_info = model_info
         self.future_dir = future_dir
         self.stats = stats
+        self.selection = selection
         self.obj_bounds: dict[str, tuple[np.ndarray, np.ndarray] | None] = {}
+        self.claimed: set[str] = set()  # instance ids of rooms read so far (ATISS: rooms it parsed)
 
     def bounds_from_obj(self, jid: str) -> tuple[np.ndarray, np.ndarray] | None:
-        """(min, max) of the ``v`` lines of ``<future_dir>/<jid>/raw_model.obj``, cached."""
+        """(min, max) of model ``jid``'s bounding box, cached, read as ATISS reads it: its cached
+        ``bbox_vertices.npy`` where one exists, else ``raw_model.obj`` through trimesh (vertices that
+        faces use).  ``None`` where neither is there or readable."""
         if jid in self.obj_bounds:
             return self.obj_bounds[jid]
         result = None
         if self.future_dir is not None:
-            path = self.future_dir / jid / "raw_model.obj"
-            lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-            try:
-                with open(path, "rb") as fh:
-                    for lineno, line in enumerate(fh, start=1):
-                        if line.startswith((b"v ", b"v\t")):
-                            try:
-                                v = np.array([float(t) for t in line.split()[1:4]])
-                            except ValueError:
-                                v = np.array([])
-                            if v.shape != (3,) or not np.isfinite(v).all():
-                                self.stats.note(f"{path}:{lineno}: malformed vertex line")
-                                lo = None
-                                break
-                            np.minimum(lo, v, out=lo)
-                            np.maximum(hi, v, out=hi)
-                if lo is not None and np.isfinite(lo).all():
-                    result = (lo, hi)
-            except OSError:
-                pass
+            folder = self.future_dir / jid
+            result = self._bbox_vertices(folder / "bbox_vertices.npy")
+            if result is None and (folder / "raw_model.obj").is_file():
+                result = self._obj_bounds(folder / "raw_model.obj")
         self.obj_bounds[jid] = result
         return result
+
+    def _bbox_vertices(self, path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+        if not path.is_file():
+            return None
+        try:
+            v = np.load(path, allow_pickle=False)
+        except (OSError, ValueError):
+            self.stats.note(f"{path}: not a readable .npy file; reading raw_model.obj instead")
+            return None
+        if v.ndim != 2 or v.shape[1] != 3 or not len(v) or not np.isfinite(v).all():
+            self.stats.note(f"{path}: expected (8, 3) finite corners; reading raw_model.obj instead")
+            return None
+        return v.min(axis=0).astype(np.float64), v.max(axis=0).astype(np.float64)
+
+    def _obj_bounds(self, path: Path) -> tuple[np.ndarray, np.ndarray] | None:
+        try:
+            import trimesh
+        except ImportError:
+            raise EvalkitError("reading 3D-FUTURE models needs trimesh: pip install trimesh") from None
+        try:
+            mesh = trimesh.load(path, process=False, force="mesh", skip_materials=True)
+            bounds = None if mesh.is_empty else mesh.bounds
+        except Exception as exc:  # trimesh raises many kinds on a malformed file
+            self.stats.note(f"{path}: cannot read ({type(exc).__name__}: {exc})")
+            return None
+        if bounds is None or not np.isfinite(bounds).all():
+            self.stats.note(f"{path}: no usable vertices")
+            return None
+        return np.asarray(bounds[0], dtype=np.float64), np.asarray(bounds[1], dtype=np.float64)
 
     def read(self, path: Path, room_type: str,
              pick: Callable[[str, str], tuple[str, str | None] | None],
@@ -611,10 +556,6 @@ class _Reader:
         if not isinstance(rooms, list):
             raise InputError(path, None, "scene.room", "missing or not a list")
         needle = ROOM_TYPES[room_type]
-        wanted = [(i, r) for i, r in enumerate(rooms)
-                  if isinstance(r, dict) and needle in str(r.get("type", "")).lower()]  # fmt: skip
-        if not wanted:
-            return
         house_uid = data.get("uid") if isinstance(data.get("uid"), str) else path.stem
         furniture = {}
         for i, f in enumerate(data.get("furniture") or []):
@@ -628,49 +569,85 @@ class _Reader:
             meshes[m["uid"]] = (i, m)
         openings = None  # the house's doors and windows, built on first use
 
-        for ri, room in wanted:
-            stats.rooms += 1
+        for ri, room in enumerate(rooms):
+            if not isinstance(room, dict):
+                continue
             inst = room.get("instanceid")
-            if not isinstance(inst, str) or not inst:
-                raise InputError(path, None, f"scene.room[{ri}].instanceid", "must be a non-empty string")
+            children = room.get("children") or []
+            wanted = needle in str(room.get("type", "")).lower()
+            if wanted:
+                if not isinstance(inst, str) or not inst:
+                    raise InputError(path, None, f"scene.room[{ri}].instanceid", "must be a non-empty string")
+                if not isinstance(children, list):
+                    raise InputError(path, None, f"scene.room[{ri}].children", "must be a list")
+            elif not isinstance(inst, str) or not isinstance(children, list):
+                continue
+            # ATISS parses every room; one that survives its parse-time checks claims its instance id
+            valid = [c for c in children if isinstance(c, dict) and _is_valid_furniture(c.get("ref"), furniture)]
+            parse_drop = atiss_selection.parse_drop([_scale_of(c) for c in valid]) if self.selection else None
+            duplicate = inst in self.claimed
+            if parse_drop is None and not duplicate:
+                self.claimed.add(inst)
+            if not wanted:
+                continue
+            stats.rooms += 1
+            where = f"{path}: {inst}"
+            if parse_drop is not None:
+                self._skip(f"atiss:{parse_drop}", where)
+                continue
+            if duplicate:
+                self._skip("atiss:duplicate_instance" if self.selection else "duplicate_instance", where,
+                           "an earlier house (in file-name order) holds this instance id")  # fmt: skip
+                continue
+
+            floors = []
+            for c in children:
+                ref = c.get("ref") if isinstance(c, dict) else None
+                is_floor = isinstance(ref, str) and ref in meshes and meshes[ref][1].get("type") == "Floor"
+                if is_floor and not _is_valid_furniture(ref, furniture):  # ATISS: furniture first
+                    mi, m = meshes[ref]
+                    floors.append(_mesh_arrays(m, path, f"mesh[{mi}]"))
+            fld = f"scene.room[{ri}].children"
+            kids = [self.child(path, f"{fld}[{ci}]", c, furniture, meshes, room_type, where)
+                    for ci, c in enumerate(children)]  # fmt: skip
+            kids = [k for k in kids if k is not None]
+            frame = None
+            if floors:
+                allxyz = np.concatenate([xyz for xyz, _ in floors])
+                if len(allxyz):
+                    lo, hi = allxyz.min(axis=0), allxyz.max(axis=0)
+                    frame = ((lo[0] + hi[0]) / 2, (lo[2] + hi[2]) / 2, hi[0] - lo[0], hi[2] - lo[2])
+            if self.selection is not None:
+                problem = next((k.problem for k in kids if k.box is None), None)
+                if problem is not None:  # ATISS itself stops on such a room
+                    self._skip(f"atiss:{problem}", where)
+                    continue
+                reason = self.selection.reject(inst, [k.box for k in kids],
+                                               None if frame is None else frame[2:])  # fmt: skip
+                if reason is not None:
+                    self._skip("no_floor" if reason == "no_floor" else f"atiss:{reason}", where)
+                    continue
+            if frame is None:
+                self._skip("no_floor", where, "no Floor mesh")
+                continue
             picked = pick(house_uid, inst)
             if picked is None:
                 continue
             lid, split = picked
-            where = f"{path}: {inst}"
-            children = room.get("children") or []
-            if not isinstance(children, list):
-                raise InputError(path, None, f"scene.room[{ri}].children", "must be a list")
-
-            floor_tris = []
-            for c in children:
-                ref = c.get("ref") if isinstance(c, dict) else None
-                if isinstance(ref, str) and ref in meshes and "floor" in str(meshes[ref][1].get("type", "")).lower():
-                    mi, m = meshes[ref]
-                    xyz, faces = _mesh_arrays(m, path, f"mesh[{mi}]")
-                    floor_tris.append(xyz[:, [0, 2]][faces])
-            if not floor_tris:
-                stats.skipped["no_floor"] += 1
-                stats.note(f"{where}: skipped: no Floor mesh")
-                continue
             try:
-                verts, extra = floor_outline(np.concatenate(floor_tris))
+                tris = np.concatenate([xyz[:, [0, 2]][faces] for xyz, faces in floors])
+                verts, extra = floor_outline(tris)
                 plan = FloorPlan(tuple(verts))
                 problem = plan.problem()
                 if problem:
                     raise FloorError(f"the floor outline {problem}")
             except FloorError as exc:
-                stats.skipped["bad_floor"] += 1
-                stats.note(f"{where}: skipped: {exc}")
+                self._skip("bad_floor", where, str(exc))
                 continue
             if extra:
-                stats.note(f"{where}: {extra} extra floor boundary loops (holes, pieces): kept the largest")
+                stats.note(f"{where}: the floor had {extra} holes or extra pieces: holes filled, pieces joined")
 
-            objects = []
-            for ci, c in enumerate(children):
-                obj = self.child_object(path, f"scene.room[{ri}].children[{ci}]", c, furniture, meshes, where)
-                if obj is not None:
-                    objects.append(obj)
+            objects = [k.obj for k in kids if k.obj is not None]
             if openings is None:
                 openings = []
                 for uid, (mi, m) in meshes.items():
@@ -687,8 +664,7 @@ class _Reader:
                         openings.append(op)
             doors_windows = _attach_openings(openings, plan.vertices)
 
-            xmin, ymin, xmax, ymax = plan.bounds
-            ox, oy = (xmin + xmax) / 2, (ymin + ymax) / 2
+            ox, oy = frame[0], frame[1]
             plan = FloorPlan(tuple((_r(x - ox), _r(y - oy)) for x, y in plan.vertices))
             placed = tuple(Object(o.category, _r(o.x - ox), _r(o.y - oy), _r(o.w), _r(o.d), o.theta,
                                   None if o.h is None else _r(o.h))
@@ -704,67 +680,107 @@ class _Reader:
                 stats.augmented += len(layout.meta["augmented"])
             yield layout
 
-    def child_object(self, path: Path, fld: str, child: Any, furniture: dict, meshes: dict,
-                     where: str) -> Object | None:  # fmt: skip
+    def _skip(self, reason: str, where: str, why: str | None = None) -> None:
+        self.stats.skipped[reason] += 1
+        self.stats.note(f"{where}: skipped: {why or reason}")
+
+    def child(self, path: Path, fld: str, child: Any, furniture: dict, meshes: dict, room_type: str,
+              where: str) -> _Child | None:  # fmt: skip
+        """A furniture child: its evalkit object (``None`` where dropped, counted) and its ATISS box;
+        ``None`` for a mesh child, a dangling reference or invalid furniture."""
         stats = self.stats
         if not isinstance(child, dict):
             raise InputError(path, None, fld, "must be an object")
         ref = child.get("ref")
-        if isinstance(ref, str) and ref in meshes:
-            return None
         f = furniture.get(ref) if isinstance(ref, str) else None
         if f is None:
-            stats.dropped["missing_ref"] += 1
+            if not (isinstance(ref, str) and ref in meshes):
+                stats.dropped["missing_ref"] += 1
             return None
         if not f.get("valid"):  # the official toolbox and ATISS use only furniture with valid: true
             stats.dropped["invalid"] += 1
             return None
+        scale = tuple(_numbers(child.get("scale", [1, 1, 1]), 3, path, f"{fld}.scale"))
         jid = f.get("jid")
         info = self.model_info.get(jid) if isinstance(jid, str) else None
         if info is None:
             stats.dropped["unknown_model"] += 1
             stats.note(f"{where}: {ref}: model {jid} not in model_info.json")
-            return None
-        cat = info.evalkit_category
-        if cat is None:
-            stats.dropped["unknown_category"] += 1
-            stats.unknown_categories[info.category or "<none>"] += 1
-            return None
-        pos = _numbers(child.get("pos"), 3, path, f"{fld}.pos")
+            return _Child(None, None, scale, "unknown_model")
+        pos = np.array(_numbers(child.get("pos"), 3, path, f"{fld}.pos"))
         rot = _numbers(child.get("rot", [0, 0, 0, 1]), 4, path, f"{fld}.rot")
-        scale = [abs(s) for s in _numbers(child.get("scale", [1, 1, 1]), 3, path, f"{fld}.scale")]
         R = _quat_matrix(rot)
         if R is None:
             stats.dropped["bad_rotation"] += 1
             stats.note(f"{where}: {ref}: zero rotation quaternion")
-            return None
-        centre = np.zeros(3)  # model-local bounding-box centre; 3D-FUTURE models are centred in x, z
-        ext = None
-        for key in ("bbox", "size"):
-            v = f.get(key)
-            if (isinstance(v, list) and len(v) == 3
-                    and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-                    and all(0 < x <= MAX_EXTENT for x in v)):  # fmt: skip
-                ext = np.array(v, dtype=np.float64)
-                break
-        if ext is None:
-            bounds = self.bounds_from_obj(jid)
-            if bounds is not None and (bounds[1] - bounds[0] > 0).all():
-                ext, centre = bounds[1] - bounds[0], (bounds[0] + bounds[1]) / 2
-                centre[1] = 0.0
-        if ext is None:
+            return _Child(None, None, scale, "bad_rotation")
+        bounds = self.bounds_from_obj(jid)
+        if bounds is None:  # the house's own numbers; the model assumed centred in x, z and on the floor
+            for key in ("bbox", "size"):
+                v = f.get(key)
+                if (isinstance(v, list) and len(v) == 3
+                        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+                        and all(0 < x <= MAX_EXTENT for x in v)):  # fmt: skip
+                    e = np.array(v, dtype=np.float64)
+                    bounds = (np.array([-e[0] / 2, 0.0, -e[2] / 2]), np.array([e[0] / 2, e[1], e[2] / 2]))
+                    break
+        if bounds is None:
             stats.dropped["no_size"] += 1
-            stats.note(f"{where}: {ref}: no bbox/size and no raw_model.obj for {jid}")
-            return None
-        ext = ext * scale
-        offset = R @ (centre * scale)
-        return Object(cat, pos[0] + offset[0], pos[2] + offset[2], float(ext[0]), float(ext[2]),
-                      _theta_of(R), float(ext[1]))  # fmt: skip
+            stats.note(f"{where}: {ref}: no raw_model.obj for {jid} and no bbox/size")
+            return _Child(None, None, scale, "no_size")
+        lo, hi = bounds
+        s = np.array(scale)
+        # ATISS's box: the model's bounding-box corners scaled (signed), rotated and moved; its centre
+        # is the mean of the corners, its half extents half the scaled edge lengths
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+        placed = (corners * s) @ R.T + pos
+        box = atiss_selection.Box(atiss_label(info.category), jid, float(placed[:, 1].min()), float(placed[:, 1].max()))
+        cat = evalkit_category(info.category, room_type)
+        if cat is None:
+            stats.dropped["unknown_category"] += 1
+            stats.unknown_categories[info.category or "<none>"] += 1
+            return _Child(None, box, scale)
+        if not all(atiss_selection.SCALE_MIN <= abs(v) <= atiss_selection.SCALE_MAX for v in scale):
+            stats.dropped["bad_scale"] += 1
+            stats.note(f"{where}: {ref}: scale {list(scale)} outside [1e-5, 5] in size")
+            return _Child(None, box, scale)
+        centre = placed.mean(axis=0)
+        ext = (hi - lo) * np.abs(s)
+        obj = Object(cat, float(centre[0]), float(centre[2]), float(ext[0]), float(ext[2]), _theta_of(R), float(ext[1]))
+        return _Child(obj, box, scale)
+
+def _is_valid_furniture(ref: Any, furniture: Mapping[str, dict]) -> bool:
+    return isinstance(ref, str) and ref in furniture and bool(furniture[ref].get("valid"))
+
+
+def _scale_of(child: dict) -> list[float]:
+    """A child's scale for ATISS's parse-time check (a malformed one is reported when the room is read)."""
+    s = child.get("scale", [1, 1, 1])
+    ok = isinstance(s, list) and len(s) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in s)
+    return [float(v) for v in s] if ok else [1.0, 1.0, 1.0]
 
 
 def _check_room_type(room_type: str) -> None:
     if room_type not in ROOM_TYPES:
         raise EvalkitError(f"unknown room type {room_type!r}; known: {', '.join(ROOM_TYPES)}")
+
+
+SELECTIONS = ("atiss",)
+
+
+def _selection(room_type: str, selection: str | None, invalid_rooms: str | os.PathLike | None,
+               blacklist: str | os.PathLike | None) -> atiss_selection.Selection | None:  # fmt: skip
+    if selection is None:
+        if invalid_rooms is not None or blacklist is not None:
+            raise EvalkitError("an invalid-room list or model blacklist needs selection='atiss'")
+        return None
+    if selection not in SELECTIONS:
+        raise EvalkitError(f"unknown room selection {selection!r}; known: {', '.join(SELECTIONS)}")
+    return atiss_selection.Selection(
+        room_type,
+        atiss_selection.read_id_list(invalid_rooms) if invalid_rooms is not None else (),
+        atiss_selection.read_id_list(blacklist) if blacklist is not None else (),
+    )
 
 
 def read_house(path: str | os.PathLike, model_info: Mapping[str, ModelInfo], *,
@@ -773,20 +789,15 @@ def read_house(path: str | os.PathLike, model_info: Mapping[str, ModelInfo], *,
                stats: ReadStats | None = None) -> list[Layout]:  # fmt: skip
     """The layouts of one house file's rooms of ``room_type``, ids = room instanceids.
 
-    ``future_dir`` is where ``<jid>/raw_model.obj`` is looked up for furniture without a size;
-    ``augment_seed`` (an int) applies :func:`augment_layout`; ``stats`` collects what was dropped.
+    ``future_dir`` is where each model's ``<jid>/raw_model.obj`` is read (the house's ``bbox`` or
+    ``size`` stands in where it is missing); ``augment_seed`` (an int) applies
+    :func:`augment_layout`; ``stats`` collects what was dropped.
     """
     _check_room_type(room_type)
     fd = Path(future_dir) if future_dir is not None else None
-    used: set[str] = set()
 
     def pick(house_uid: str, inst: str) -> tuple[str, None]:
-        lid, n = inst, 1
-        while lid in used:
-            n += 1
-            lid = f"{inst}~{n}"
-        used.add(lid)
-        return lid, None
+        return inst, None  # a repeated instance id was skipped already
 
     reader = _Reader(model_info, fd, stats if stats is not None else ReadStats())
     out = list(reader.read(Path(path), room_type, pick, augment_seed))
@@ -798,9 +809,12 @@ def iter_dataset(front_dir: str | os.PathLike, future_dir: str | os.PathLike, *,
                  room_type: str = "bedroom", splits_csv: str | os.PathLike | None = None,
                  split: str | Sequence[str] | None = None, augment: bool = True, seed: int = 0,
                  max_objects: int | None = None, progress: Callable[[int, int], None] | None = None,
-                 stats: ReadStats | None = None) -> Iterator[Layout]:  # fmt: skip
+                 stats: ReadStats | None = None, selection: str | None = None,
+                 invalid_rooms: str | os.PathLike | None = None,
+                 blacklist: str | os.PathLike | None = None) -> Iterator[Layout]:  # fmt: skip
     """Stream :func:`read_dataset`'s layouts, one house file at a time."""
     _check_room_type(room_type)
+    chosen = _selection(room_type, selection, invalid_rooms, blacklist)
     front = Path(front_dir)
     if not front.is_dir():
         raise EvalkitError(f"{front}: 3D-FRONT folder not found")
@@ -819,7 +833,7 @@ def iter_dataset(front_dir: str | os.PathLike, future_dir: str | os.PathLike, *,
     if not files:
         raise EvalkitError(f"{front}: no 3D-FRONT house files (*.json)")
     stats = stats if stats is not None else ReadStats()
-    reader = _Reader(model_info, Path(future_dir), stats)
+    reader = _Reader(model_info, Path(future_dir), stats, chosen)
     used: set[str] = set()
     matched = 0
     current: list[Path] = []
@@ -834,7 +848,7 @@ def iter_dataset(front_dir: str | os.PathLike, future_dir: str | os.PathLike, *,
                     key, sp = k, splits[k]
                     break
             else:
-                stats.skipped["not_in_splits"] += 1
+                stats.skipped["atiss:not_in_splits" if chosen else "not_in_splits"] += 1
                 return None
             matched += 1
             if sp not in wanted:
@@ -870,7 +884,9 @@ def read_dataset(front_dir: str | os.PathLike, future_dir: str | os.PathLike, *,
                  room_type: str = "bedroom", splits_csv: str | os.PathLike | None = None,
                  split: str | Sequence[str] | None = None, augment: bool = True, seed: int = 0,
                  max_objects: int | None = None, progress: Callable[[int, int], None] | None = None,
-                 stats: ReadStats | None = None) -> list[Layout]:  # fmt: skip
+                 stats: ReadStats | None = None, selection: str | None = None,
+                 invalid_rooms: str | os.PathLike | None = None,
+                 blacklist: str | os.PathLike | None = None) -> list[Layout]:  # fmt: skip
     """Every room of ``room_type`` in the house files ``<front_dir>/*.json`` (sorted by name).
 
     - ``splits_csv``/``split``: keep rooms listed in an ATISS split file (of ``split``: a name or
@@ -882,10 +898,15 @@ def read_dataset(front_dir: str | os.PathLike, future_dir: str | os.PathLike, *,
       sequence holds 20 objects in all).
     - ``progress(done, total)`` after each house; ``stats`` (a :class:`ReadStats`) collects what was
       kept and dropped, also logged at INFO level.
+    - One room per instance id: the first house (in file-name order) that holds it.
+    - ``selection="atiss"``: ATISS's own room selection (:mod:`evalkit.datasets.atiss_selection`),
+      with ATISS's invalid-room list ``invalid_rooms`` and model blacklist ``blacklist`` where given;
+      the split file then plays ATISS's split rule. ``stats.skipped`` counts each rule's rooms.
     """
     return list(iter_dataset(front_dir, future_dir, room_type=room_type, splits_csv=splits_csv,
                              split=split, augment=augment, seed=seed, max_objects=max_objects,
-                             progress=progress, stats=stats))  # fmt: skip
+                             progress=progress, stats=stats, selection=selection,
+                             invalid_rooms=invalid_rooms, blacklist=blacklist))  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------

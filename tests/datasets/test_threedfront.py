@@ -22,7 +22,6 @@ import pytest
 from shapely.geometry import Point, Polygon
 
 from evalkit.datasets.threedfront import (
-    CATEGORY_MAP,
     FloorError,
     ReadStats,
     floor_outline,
@@ -74,7 +73,6 @@ def copy_fixture(tmp_path, houses=("house_a.json", "house_b.json", "house_c.json
 
 
 def test_category_map_is_case_and_slash_insensitive():
-    assert set(CATEGORY_MAP.values()) <= set(CATEGORY_ID)
     assert map_category("King-size Bed") == "bed"
     assert map_category("KING-SIZE BED") == "bed"
     assert map_category("Corner/Side Table") == "side_table"
@@ -84,6 +82,10 @@ def test_category_map_is_case_and_slash_insensitive():
     assert map_category("Pendant Lamp") == "chandelier"
     assert map_category("Plant") is None
     assert map_category(None) is None
+    # in a bedroom, ATISS's bedroom table decides: corner/side, round end and dining tables are one class
+    assert map_category("Dining Table") == "table" and map_category("Dining Table", "bedroom") == "side_table"
+    assert map_category("Lounge Chair / Cafe Chair / Office Chair", "bedroom") == "chair"
+    assert map_category("Floor Lamp", "bedroom") == "floor_lamp"  # not in ATISS's table: the fallback
 
 
 def test_load_model_info():
@@ -185,9 +187,22 @@ def test_floor_outline_keeps_the_outer_loop_of_a_floor_with_a_hole():
     assert verts == o and extra == 1
 
 
-def test_floor_outline_rejects_a_bow_tie():
-    with pytest.raises(FloorError, match="touches itself"):
-        floor_outline([[(0, 0), (1, 0), (1, 1)], [(1, 1), (2, 1), (2, 2)]])
+def test_floor_outline_keeps_every_piece():
+    # two 1 x 1 squares 0.5 m apart: one polygon, both squares and a 1 cm corridor between them
+    sq = lambda x0: [[(x0, 0), (x0 + 1, 0), (x0 + 1, 1)], [(x0, 0), (x0 + 1, 1), (x0, 1)]]  # noqa: E731
+    verts, extra = floor_outline(sq(0) + sq(1.5))
+    plan = Polygon(verts)
+    assert extra == 1 and plan.is_valid and Polygon(verts).exterior.is_ccw
+    assert 2 + 0.5 * 0.01 <= plan.area <= 2 + 0.5 * 0.01 + 1e-4  # the caps may stick out past a corner
+    assert plan.bounds == pytest.approx((0, 0, 2.5, 1), abs=0.005)
+    # a bow tie (two triangles touching at a corner) is one floor too
+    verts, extra = floor_outline([[(0, 0), (1, 0), (1, 1)], [(1, 1), (2, 1), (2, 2)]])
+    assert extra == 1 and Polygon(verts).is_valid and Polygon(verts).area == pytest.approx(1, abs=2e-4)
+
+
+def test_floor_outline_rejects_a_floor_without_area():
+    with pytest.raises(FloorError, match="no area"):
+        floor_outline([[(0, 0), (1, 0), (2, 0)], [(0, 0), (0, 0), (1, 1)]])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -345,11 +360,13 @@ def test_split_errors(tmp_path):
         read(splits_csv=SPLITS, split="dev")
 
 
-def test_colliding_instanceids_get_the_house_prefix(tmp_path):
+def test_one_room_per_instance_id_the_first_in_file_order(tmp_path):
     front = copy_fixture(tmp_path, ["house_b.json"])
-    shutil.copy(front / "house_b.json", front / "house_b2.json")
-    ids = [lay.id for lay in read_dataset(front, FUTURE, augment=False)]
-    assert ids == ["SecondBedroom-2002", "house_b2_SecondBedroom-2002"]
+    shutil.copy(front / "house_b.json", front / "house_a2.json")  # sorts first
+    stats = ReadStats()
+    lays = read_dataset(front, FUTURE, augment=False, stats=stats)
+    assert [(lay.id, lay.meta["house"]) for lay in lays] == [("SecondBedroom-2002", "house_a2")]
+    assert stats.skipped["duplicate_instance"] == 1
 
 
 def test_max_objects():
@@ -383,16 +400,16 @@ def test_bad_house_structure(tmp_path):
 def test_rooms_without_a_usable_floor_are_skipped_and_counted(tmp_path):
     data = json.loads((FRONT / "house_c.json").read_text())
     for m in data["mesh"]:
-        if m["uid"] == "3101/floor":  # the bedroom: make its floor a bow tie
-            m["xyz"] = [0, 0, 0, 1, 0, 0, 1, 0, 1, 2, 0, 1, 2, 0, 2]
-            m["faces"] = [0, 1, 2, 2, 3, 4]
+        if m["uid"] == "3101/floor":  # the bedroom: make its floor a line
+            m["xyz"] = [0, 0, 0, 1, 0, 0, 2, 0, 0]
+            m["faces"] = [0, 1, 2]
     data["scene"]["room"].append({"type": "Bedroom", "instanceid": "Bedroom-3003", "children": []})
     path = tmp_path / "house_c.json"
     path.write_text(json.dumps(data))
     stats = ReadStats()
     assert read_house(path, load_model_info(FUTURE), stats=stats) == []
     assert stats.skipped == {"bad_floor": 1, "no_floor": 1}
-    assert any("Bedroom-3002: skipped: the floor boundary touches itself" in n for n in stats.notes)
+    assert any("Bedroom-3002: skipped: the floor has no area" in n for n in stats.notes)
 
 
 def test_folders_and_progress(tmp_path):
