@@ -41,6 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--room-type", default="bedroom")
     f.add_argument("--splits", type=Path, help="ATISS split CSV (room id,split)")
     f.add_argument("--split", help="keep only this split of --splits (train, val, test)")
+    f.add_argument("--filter", choices=("atiss",), help="atiss: ATISS's own room selection (the paper's rooms)")
+    f.add_argument("--invalid-rooms", type=Path, help="with --filter atiss: ATISS's invalid-room list")
+    f.add_argument("--blacklist", type=Path, help="with --filter atiss: ATISS's model blacklist")
     f.add_argument("--no-augment", action="store_true", help="skip the tv/computer/lamp augmentation")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--out", required=True, type=Path)
@@ -109,11 +112,17 @@ def cmd_data_threedfront(args: argparse.Namespace) -> int:
 
     if args.split and not args.splits:
         raise EvalkitError("--split needs --splits CSV")
+    if (args.invalid_rooms or args.blacklist) and not args.filter:
+        raise EvalkitError("--invalid-rooms and --blacklist need --filter atiss")
+    stats = threedfront.ReadStats()
     layouts = threedfront.read_dataset(args.front, args.future, room_type=args.room_type,
                                        splits_csv=args.splits, split=args.split,
-                                       augment=not args.no_augment, seed=args.seed)  # fmt: skip
+                                       augment=not args.no_augment, seed=args.seed, stats=stats,
+                                       selection=args.filter, invalid_rooms=args.invalid_rooms,
+                                       blacklist=args.blacklist)  # fmt: skip
     write_layouts(args.out, layouts)
     print(f"wrote {len(layouts)} {args.room_type} layouts to {args.out}")
+    print(stats.rooms_line())
     return 0
 
 

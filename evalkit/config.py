@@ -170,6 +170,12 @@ def load_config(path: str | Path, *, folder: str | Path | None = None) -> RunCon
         data_cfg["splits"] = str(splits)
         data_cfg["limit"] = data.get("limit", int, default=None, minimum=1)
         data_cfg["seed"] = data.get("seed", int, default=seed)
+        data_cfg["filter"] = data.get("filter", str, default=None, choices=("atiss",))
+        for key in ("invalid_rooms", "blacklist"):
+            p = data.path_value(key)
+            if p is not None and data_cfg["filter"] is None:
+                raise data.error(key, 'needs filter = "atiss"')
+            data_cfg[key] = str(p) if p is not None else None
 
     gen = sec("generate")
     variations = gen.get("variations", int, default=20, minimum=1)

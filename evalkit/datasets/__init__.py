@@ -31,7 +31,9 @@ def load(data: Mapping[str, Any], split: str) -> list[Layout]:
         from evalkit.datasets import threedfront
 
         layouts = threedfront.read_dataset(data["front"], data["future"], room_type=data.get("room_type", "bedroom"),
-                                           splits_csv=data["splits"], split=split, seed=int(data.get("seed", 0)))
+                                           splits_csv=data["splits"], split=split, seed=int(data.get("seed", 0)),
+                                           selection=data.get("filter"), invalid_rooms=data.get("invalid_rooms"),
+                                           blacklist=data.get("blacklist"))
         limit = data.get("limit")
         return layouts[:limit] if limit and split == data.get("split", "val") else layouts
     raise ValueError(f"unknown data kind {kind!r}")

@@ -119,6 +119,13 @@ class ReadStats:
         if len(self.notes) < MAX_NOTES:
             self.notes.append(text)
 
+    def rooms_line(self) -> str:
+        """One line: rooms of the type read, kept, and dropped by each reason (ATISS's rules in its order)."""
+        order = [f"atiss:{r}" for r in atiss_selection.REASONS]
+        keys = sorted(self.skipped, key=lambda k: (order.index(k) if k in order else len(order), k))
+        drops = ", ".join(f"{k} {self.skipped[k]}" for k in keys) or "none"
+        return f"{self.rooms} rooms of the type, {self.layouts} kept; dropped: {drops}"
+
     def summary(self) -> str:
         def fmt(c: Counter) -> str:
             return ", ".join(f"{k} {v}" for k, v in sorted(c.items())) or "none"

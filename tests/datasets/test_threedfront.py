@@ -34,7 +34,7 @@ from evalkit.datasets.threedfront import (
     reference_theta,
 )
 from evalkit.errors import EvalkitError, InputError
-from evalkit.layout import CATEGORY_ID, parse_layout
+from evalkit.layout import parse_layout
 
 FIX = Path(__file__).resolve().parents[1] / "fixtures" / "threedfront"
 FRONT, FUTURE, SPLITS = FIX / "3D-FRONT", FIX / "3D-FUTURE-model", FIX / "bedroom_threed_front_splits.csv"
