@@ -138,3 +138,33 @@ def test_atiss_code_still_gives_the_committed_boxes(tmp_path):
             assert (a["uid"], a["label"]) == (b["uid"], b["label"])
             assert [a["x"], a["z"], a["angle"], *a["size"]] == pytest.approx([b["x"], b["z"], b["angle"], *b["size"]],
                                                                             abs=1e-9)  # fmt: skip
+
+
+def test_cli_and_run_config_take_the_filter(tmp_path, capsys):
+    from evalkit import datasets
+    from evalkit.cli import main
+    from evalkit.config import load_config
+    from evalkit.layout import read_layouts
+
+    out = tmp_path / "rooms.jsonl"
+    args = ["data", "threedfront", "--front", str(FRONT), "--future", str(FUTURE), "--splits", str(STRESS / "splits.csv"),
+            "--filter", "atiss", "--invalid-rooms", str(STRESS / "invalid_rooms.txt"), "--blacklist",
+            str(STRESS / "black_list.txt"), "--no-augment", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    assert [lay.id for lay in read_layouts(out)] == ["MasterBedroom-101", "Bedroom-201"]
+    printed = capsys.readouterr().out
+    assert "17 rooms of the type, 2 kept; dropped: atiss:scale 3," in printed and "atiss:not_in_splits 1" in printed
+    assert main(args[:-2] + ["--split", "val", "--out", str(out)]) == 0
+    assert [lay.id for lay in read_layouts(out)] == ["Bedroom-201"]  # h3's room: ATISS dropped h2's first
+
+    cfg = tmp_path / "run.toml"
+    cfg.write_text(f'[data]\nkind = "threedfront"\nfront = "{FRONT}"\nfuture = "{FUTURE}"\n'
+                   f'splits = "{STRESS / "splits.csv"}"\nfilter = "atiss"\nblacklist = "{STRESS / "black_list.txt"}"\n'
+                   '[sources.random]\nsampler = "random"\n')  # fmt: skip
+    data = load_config(cfg).data
+    assert data["filter"] == "atiss" and data["invalid_rooms"] is None
+    # without the invalid-room list, Bedroom-602 (train) is kept
+    assert [lay.id for lay in datasets.load(data, "train")] == ["MasterBedroom-101", "Bedroom-602"]
+    cfg.write_text(cfg.read_text().replace('filter = "atiss"\n', ""))
+    with pytest.raises(InputError, match=r"run\.toml:6: data\.blacklist: needs filter = \"atiss\""):
+        load_config(cfg)
