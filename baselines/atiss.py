@@ -242,7 +242,7 @@ class AtissSampler:
         prefix = self.codec.encode(given, cond.floor_plan)
         kept: list[int] = []  # rows of `prefix` that are ATISS's objects
         budget = self.max_boxes  # objects ATISS may still add to this layout
-        resampled, dropped = 0, Counter()
+        resampled = 0
         with torch.no_grad():
             for _attempt in range(self.max_attempts):
                 if budget <= 0:
@@ -266,10 +266,9 @@ class AtissSampler:
                     break
                 resampled += 1
         objs, unknown = self.codec.decode(prefix, cond.floor_plan, kept)
-        dropped.update(unknown)
         meta = {"source": self.name, "floor_plan_id": cond.id, "variation": v, "seed": s,
                 "conditioning": "doors_windows+mask" if with_openings else "mask", "resampled_openings": resampled,
-                "dropped_classes": dict(sorted(dropped.items()))}  # fmt: skip
+                "dropped_classes": dict(sorted(Counter(unknown).items()))}  # fmt: skip
         return Layout(layout_id(cond.id, self.name, v), cond.room_type, cond.floor_plan,
                       tuple(cond.fixed) + tuple(objs), meta)  # fmt: skip
 

@@ -100,7 +100,8 @@ class ReadStats:
     ``bad_opening``); ``skipped``: rooms by reason (``duplicate_instance``, ``no_floor``,
     ``bad_floor``, ``max_objects``, ``not_in_splits``, ``other_split``, and with ATISS's selection
     ``atiss:<rule>`` for each rule of :data:`evalkit.datasets.atiss_selection.REASONS` and
-    ``atiss:unknown_model``/``atiss:no_size`` where ATISS itself could not read the room);
+    ``atiss:unknown_model``/``atiss:no_size``/``atiss:bad_rotation`` where ATISS itself could not
+    read the room);
     ``notes``: the first few cases as ``file: room: reason`` lines."""
 
     houses: int = 0

@@ -147,9 +147,10 @@ def test_cli_and_run_config_take_the_filter(tmp_path, capsys):
     from evalkit.layout import read_layouts
 
     out = tmp_path / "rooms.jsonl"
-    args = ["data", "threedfront", "--front", str(FRONT), "--future", str(FUTURE), "--splits", str(STRESS / "splits.csv"),
-            "--filter", "atiss", "--invalid-rooms", str(STRESS / "invalid_rooms.txt"), "--blacklist",
-            str(STRESS / "black_list.txt"), "--no-augment", "--out", str(out)]  # fmt: skip
+    args = ["data", "threedfront", "--front", str(FRONT), "--future", str(FUTURE),
+            "--splits", str(STRESS / "splits.csv"), "--filter", "atiss",
+            "--invalid-rooms", str(STRESS / "invalid_rooms.txt"), "--blacklist", str(STRESS / "black_list.txt"),
+            "--no-augment", "--out", str(out)]  # fmt: skip
     assert main(args) == 0
     assert [lay.id for lay in read_layouts(out)] == ["MasterBedroom-101", "Bedroom-201"]
     printed = capsys.readouterr().out
