@@ -295,11 +295,14 @@ DATA_KEYS: dict[str, Key | None] = {
     "front": Key(str),
     "future": Key(str),
     "splits": Key(str),
+    "filter": Key(str, None, choices=("atiss",)),  # ATISS's own room selection (evalkit.datasets.atiss_selection)
+    "invalid_rooms": Key(str),
+    "blacklist": Key(str),
 }
 DATA_KIND_KEYS: dict[str, tuple[str, ...]] = {
     "synthetic": ("rooms", "train_rooms", "seed"),
     "jsonl": ("path", "train_path", "limit"),
-    "threedfront": ("front", "future", "splits", "limit", "seed"),
+    "threedfront": ("front", "future", "splits", "limit", "seed", "filter", "invalid_rooms", "blacklist"),
 }
 GENERATE_KEYS: dict[str, Key | None] = {
     "variations": Key(int, 20, minimum=1, maximum=MAX_VARIATIONS),
@@ -392,6 +395,11 @@ def load_config(path: str | Path, *, folder: str | Path | None = None) -> RunCon
         data_cfg["splits"] = str(data.path_value("splits", required=True))
         if data_cfg["seed"] is None:
             data_cfg["seed"] = seed
+        for key in ("invalid_rooms", "blacklist"):
+            p = data.path_value(key)
+            if p is not None and data_cfg["filter"] is None:
+                raise data.error(key, 'needs filter = "atiss"')
+            data_cfg[key] = str(p) if p is not None else None
 
     gen = sec("generate")
     gen.check_keys(GENERATE_KEYS)
