@@ -19,12 +19,20 @@ draw order that passes wins, with the stream's counter set as if they had been t
 Likewise a layout that restarted decodes its next attempt in a spare slot while the current one
 runs: the first attempt in order that does not restart is the layout, as if they had run in turn.
 
+Variations of one floor plan share their work. Slots of one group (jobs that differ only in their
+random stream) that hold the very same tokens are fed once per step, the others taking a copy of
+the new cache entry and the logits; only the slots in phase are fed. And what a group has decoded
+is kept while the group runs — its prefix (room, doors, windows) and, with arg-max attributes,
+every accepted object at its place — so a slot that comes later to a known place copies the
+states instead of decoding them (:class:`_Shared`). Both give the states the slot would compute.
+
 Each layout draws from its own counter-based random streams, keyed by (seed, condition, variation)
 and, after a restart, by the attempt (so attempts can be decoded side by side):
 what a layout becomes does not depend on the other layouts of the batch, the batch size or the
 number of workers (up to float rounding in the model's matrix products, which would flip a sample
 only at an exact tie; for the shipped models the logits are bit-identical across batch sizes and
-thread counts). tests/generator/test_decode.py checks all of this token for token against a naive
+thread counts; the floor-plan encoder, whose convolutions round differently in different batches,
+encodes each floor plan on its own). tests/generator/test_decode.py checks all of this token for token against a naive
 decoder that recomputes the whole sequence for every token.
 """
 
@@ -58,7 +66,9 @@ class DecodeOptions:
     ``attributes``: ``argmax`` or ``nucleus`` for the other objects' attributes;
     ``intersection_check``: the rule of :mod:`evalkit.collisions` (and ``min_inside`` inside the
     room) after each object; ``max_attempts``: failures of one object before the layout restarts;
-    ``max_restarts``: restarts before a layout keeps the objects accepted so far and stops.
+    ``max_restarts``: restarts before a layout keeps the objects accepted so far and stops;
+    ``share_prefixes``: compute what variations of one floor plan share once (no layout changes;
+    off only to measure what it saves).
     """
 
     top_p: float = 0.9
@@ -69,6 +79,7 @@ class DecodeOptions:
     threshold: float = collisions.THRESHOLD
     min_inside: float = collisions.MIN_INSIDE
     slots: int = 256
+    share_prefixes: bool = True  # copy the key/value states of prefixes and objects variations share
 
 
 @dataclass
@@ -115,6 +126,9 @@ class DecodeStats:
     forks: int = 0  # speculative retries decoded in spare slots
     ahead: int = 0  # attempts started in spare slots before the attempt before them had restarted
     cancelled: int = 0  # ... and slots dropped because an earlier attempt made the layout
+    fed: int = 0  # tokens run through the model (a token shared by several slots counts once)
+    shared_prefixes: int = 0  # slots that started from a copy of their floor plan's decoded prefix
+    shared_rows: int = 0  # objects copied from another variation or attempt instead of decoded
     compactions: list[int] = field(default_factory=list)
     busy: list[int] = field(default_factory=list)  # slots in use at each step
 
@@ -284,22 +298,26 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
     S = max(1, min(options.slots, len(jobs) + spare))
     slots = _Slots(S, model, v_max)
     cache = KVCache(model.cfg, S, device=None)
-    values_ok, cat_free, cat_fixed = _allowed_tables()
     lo, span = bounds.ranges()
     queue = 0  # next job to assign
     step = 0
     furniture_argmax = options.attributes == "argmax"
     book = _Book(results, len(jobs), stats, furniture_argmax and options.intersection_check)
     groups = _groups(jobs)
+    shared = _Shared(groups, furniture_argmax) if options.share_prefixes else None
+    rooms: dict[int, torch.Tensor] = {}  # group -> its floor plan's encoding
     while True:
         phase = step % tk.ROW
         # --- assign waiting jobs to free slots
         free = (slots.job == FREE).nonzero().squeeze(-1)
+        injected = _NONE
         if len(free) and queue < len(jobs):
             take = free[: len(jobs) - queue]
             new_jobs = list(range(queue, queue + len(take)))
             queue += len(take)
-            _assign(slots, take, [jobs[i] for i in new_jobs], new_jobs, [groups[i] for i in new_jobs], model)
+            _assign(slots, take, [jobs[i] for i in new_jobs], new_jobs, [groups[i] for i in new_jobs], model, rooms)
+            if shared is not None:  # a floor plan's prefix decoded already: its cache is copied, not computed
+                injected = shared.start(slots, cache, take)
         active = slots.job != FREE
         n_active = int(active.sum())
         if not n_active:
@@ -312,6 +330,9 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
             slots.keep(keep)
             cache.keep(keep)
             book.chains = _renumber(book.chains, keep)
+            if len(injected[0]):
+                where = {old: i for i, old in enumerate(keep.tolist())}
+                injected = (torch.tensor([where[s_] for s_ in injected[0].tolist()], dtype=torch.long), *injected[1:])
             stats.compactions.append(len(keep))
             active = slots.job != FREE
         # the tail: layouts that restarted decode their next attempt in a spare slot meanwhile
@@ -319,60 +340,27 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
         if ahead and _start_ahead(slots, cache, book, options, stats):
             active = slots.job != FREE
             n_active = int(active.sum())
-        # --- one model step for every slot; slots out of phase feed too, but their output is unused
+        # --- one model step for the slots in phase (a slot whose attempt ended before this step, a
+        # next attempt started ahead whose first draw was the stop token, has nothing to fill)
         pos = (slots.length - 1).clamp_min(0)
         tokens = slots.seq.gather(1, pos.unsqueeze(1)).squeeze(1)
-        tokens = torch.where(active, tokens, torch.zeros_like(tokens))
-        logits = model.step(tokens, pos, cache, slots.room).float()  # (S, V)
         step += 1
         stats.steps += 1
         stats.busy.append(n_active)
-        adv = active & (pos % tk.ROW == phase) & (slots.length > 0)
-        if not adv.any():
-            continue
+        adv = active & (pos % tk.ROW == phase) & (slots.length > 0) & (tokens != tk.STOP)
+        adv[injected[0]] = False
         a = adv.nonzero().squeeze(-1)
         q = slots.length[a]  # the position each advancing slot fills now
-        lg = logits[a]
-        forced = q < slots.prefix_len[a]
-        is_cat = (q % tk.ROW == 0) & ~forced
-        row_cat = slots.seq[a, (q // tk.ROW) * tk.ROW]
-        furn_attr = ~forced & ~is_cat & _FURNITURE[row_cat]
-        use_argmax = furn_attr if furniture_argmax else torch.zeros_like(furn_attr)
-        need_draw = ~forced & ~use_argmax
-        allowed = torch.where(is_cat.unsqueeze(1), torch.where(slots.fixed[a].unsqueeze(1), cat_fixed, cat_free),
-                              values_ok)  # fmt: skip
-        tok = torch.where(forced, slots.prefix[a, q.clamp(max=tk.SEQ_LEN)], torch.zeros_like(q))
-        if use_argmax.any():
-            am = lg[:, : tk.VALUE_BINS].argmax(-1)
-            tok = torch.where(use_argmax, am, tok)
-        if need_draw.any():
-            d = need_draw.nonzero().squeeze(-1)
-            u = _draw(slots, a[d])
-            tok[d] = nucleus(lg[d], allowed[d], options.top_p, u)
-        tok = torch.where(is_cat & (q >= tk.SEQ_LEN - 1), torch.full_like(tok, tk.STOP), tok)
-        # keep the category distribution of each object's start, to redraw from after a roll-back
-        slots.cat_logits[a[is_cat]] = lg[is_cat]
-        at_prefix = q == slots.prefix_len[a]
-        slots.prefix_logits[a[at_prefix]] = lg[at_prefix]
-        slots.seq[a, q] = tok
-        slots.length[a] = q + 1
+        lg = _feed(model, slots, cache, a, tokens[a], pos[a], options.share_prefixes, stats)
         slots.steps[a.numpy()] += 1
-        if book.memo:  # a category known to fail here (in this or another attempt or variation) is not decoded
-            first = at_prefix & is_cat
-            if first.any():
-                slots.failed[a[first]] = book.known_at(slots, a[first], q[first])
-            hit = is_cat & (tok != tk.STOP) & slots.failed[a, tok.clamp(max=tk.VOCAB_SIZE - 1)]
-            if hit.any():
-                stats.known_repeats += int(hit.sum())
-                _after_failure(slots, a[hit], q[hit], options, stats, book)
-        # an unconditional layout's floor plan is its generated room row
-        room_done = (q == tk.ROW - 1) & (slots.prefix_len[a] < tk.ROW)
-        if room_done.any():
-            _room_from_row(slots, a[room_done], lo, span)
-        # --- the intersection check, for slots that just completed a furniture object
-        done_obj = furn_attr & (q % tk.ROW == tk.ROW - 1)
-        if done_obj.any():
-            _accept_or_reject(slots, cache, a[done_obj], options, lo, span, stats, book, queue >= len(jobs))
+        if len(injected[0]):
+            a, q, lg = torch.cat([a, injected[0]]), torch.cat([q, injected[1]]), torch.cat([lg, injected[2]])
+        if shared is not None:
+            shared.record(slots, cache, a, q, lg)
+        while len(a):
+            _advance(slots, cache, a, q, lg, options, lo, span, stats, book, queue >= len(jobs))
+            # an object already decoded at this place (in another variation or attempt) is copied
+            a, q, lg = shared.follow(slots, cache, a, q, lo, span, book) if shared is not None else _NONE
         # --- finished layouts
         fin = (slots.job >= 0) & (slots.length > 0)  # forks never finish: they win or are dropped
         last = slots.seq.gather(1, (slots.length - 1).clamp_min(0).unsqueeze(1)).squeeze(1)
@@ -384,8 +372,224 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
                             int(slots.steps[s]))  # fmt: skip
             slots.job[s] = FREE
             book.finished(slots, j, attempt, res)
+        if shared is not None and phase == 0:
+            shared.forget_finished(results)
+    if shared is not None:
+        stats.shared_rows, stats.shared_prefixes = shared.rows_copied, shared.prefixes_copied
     stats.seconds += time.perf_counter() - t_start
     return results  # type: ignore[return-value]
+
+
+def _feed(model: LayoutTransformer, slots: _Slots, cache: KVCache, a: torch.Tensor, tokens: torch.Tensor,
+          pos: torch.Tensor, share: bool, stats: DecodeStats) -> torch.Tensor:  # fmt: skip
+    """Feed the slots ``a`` their last token at ``pos``: their cache gets its entry and the
+    next-token logits (R, V) come back.
+
+    With ``share``, slots of one group holding the very same tokens up to ``pos`` (variations on
+    their common prefix, or on an identical category path with arg-max attributes) are computed
+    once: the first of them is fed and the others take a copy of its new cache entry and its
+    logits, which is what feeding them would give.
+    """
+    if not len(a):
+        return torch.zeros(0, tk.VOCAB_SIZE)
+    lead = _leaders(slots, a, pos) if share else np.arange(len(a))
+    leaders = np.unique(lead)
+    stats.fed += len(leaders)
+    if 2 * len(leaders) > slots.n:
+        # reading a subset of the cache costs a copy of it: past half the slots, feeding every slot
+        # (those not in phase feed their last token again, which rewrites the same entry) is cheaper
+        every = slots.seq.gather(1, (slots.length - 1).clamp_min(0).unsqueeze(1)).squeeze(1)
+        every = torch.where(slots.job != FREE, every, torch.zeros_like(every))
+        every[a] = tokens
+        at = (slots.length - 1).clamp_min(0)
+        return model.step(every, at, cache, slots.room).float()[a]
+    li = torch.from_numpy(leaders)
+    rows = a[li]
+    out = model.step(tokens[li], pos[li], cache, None if slots.room is None else slots.room[rows], rows=rows).float()
+    follow = torch.from_numpy(np.nonzero(lead != np.arange(len(a)))[0])
+    src, p = a[torch.from_numpy(lead)[follow]], pos[follow]
+    cache.k[:, a[follow], :, p] = cache.k[:, src, :, p]
+    cache.v[:, a[follow], :, p] = cache.v[:, src, :, p]
+    return out[torch.from_numpy(np.searchsorted(leaders, lead))]
+
+
+def _leaders(slots: _Slots, a: torch.Tensor, pos: torch.Tensor) -> np.ndarray:
+    """For each slot of ``a``, the index (into ``a``) of the first slot of its group holding the
+    same tokens up to the same position: itself when there is none. Tokens are hashed, and a
+    match is confirmed token by token."""
+    p = pos.numpy().astype(np.int64)
+    span = int(p.max()) + 1
+    seq = slots.seq[a, :span].numpy().astype(np.uint64)
+    valid = np.arange(span)[None, :] <= p[:, None]
+    with np.errstate(over="ignore"):
+        z = _mix((seq + np.uint64(1)) * _GOLD + np.arange(span, dtype=np.uint64) * _M1)
+        h = np.where(valid, z, np.uint64(0)).sum(1, dtype=np.uint64)
+        key = _mix(h ^ _mix(slots.group[a].numpy().astype(np.uint64) * _M2 + p.astype(np.uint64)))
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    lead = first[inverse.reshape(-1)]
+    g = slots.group[a].numpy()
+    same = (((seq == seq[lead]) | ~valid).all(1)) & (p == p[lead]) & (g == g[lead])
+    return np.where(same, lead, np.arange(len(a)))
+
+
+_NONE = (torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long), torch.zeros(0, tk.VOCAB_SIZE))
+
+
+def _advance(slots: _Slots, cache: KVCache, a: torch.Tensor, q: torch.Tensor, lg: torch.Tensor,
+             options: DecodeOptions, lo: torch.Tensor, span: torch.Tensor, stats: DecodeStats, book: _Book,
+             may_fork: bool) -> None:  # fmt: skip
+    """Fill position ``q`` of the slots ``a`` from their next-token logits ``lg``: a forced prefix
+    token, an arg-max attribute or a draw; then the memo of known failures, the room of an
+    unconditional layout, and the intersection check of the objects this completes."""
+    values_ok, cat_free, cat_fixed = _allowed_tables()
+    forced = q < slots.prefix_len[a]
+    is_cat = (q % tk.ROW == 0) & ~forced
+    row_cat = slots.seq[a, (q // tk.ROW) * tk.ROW]
+    furn_attr = ~forced & ~is_cat & _FURNITURE[row_cat]
+    use_argmax = furn_attr if options.attributes == "argmax" else torch.zeros_like(furn_attr)
+    need_draw = ~forced & ~use_argmax
+    allowed = torch.where(is_cat.unsqueeze(1), torch.where(slots.fixed[a].unsqueeze(1), cat_fixed, cat_free),
+                          values_ok)  # fmt: skip
+    tok = torch.where(forced, slots.prefix[a, q.clamp(max=tk.SEQ_LEN)], torch.zeros_like(q))
+    if use_argmax.any():
+        am = lg[:, : tk.VALUE_BINS].argmax(-1)
+        tok = torch.where(use_argmax, am, tok)
+    if need_draw.any():
+        d = need_draw.nonzero().squeeze(-1)
+        u = _draw(slots, a[d])
+        tok[d] = nucleus(lg[d], allowed[d], options.top_p, u)
+    tok = torch.where(is_cat & (q >= tk.SEQ_LEN - 1), torch.full_like(tok, tk.STOP), tok)
+    # keep the category distribution of each object's start, to redraw from after a roll-back
+    slots.cat_logits[a[is_cat]] = lg[is_cat]
+    at_prefix = q == slots.prefix_len[a]
+    slots.prefix_logits[a[at_prefix]] = lg[at_prefix]
+    slots.seq[a, q] = tok
+    slots.length[a] = q + 1
+    if book.memo:  # a category known to fail here (in this or another attempt or variation) is not decoded
+        first = at_prefix & is_cat
+        if first.any():
+            slots.failed[a[first]] = book.known_at(slots, a[first], q[first])
+        hit = is_cat & (tok != tk.STOP) & slots.failed[a, tok.clamp(max=tk.VOCAB_SIZE - 1)]
+        if hit.any():
+            stats.known_repeats += int(hit.sum())
+            _after_failure(slots, a[hit], q[hit], options, stats, book)
+    # an unconditional layout's floor plan is its generated room row
+    room_done = (q == tk.ROW - 1) & (slots.prefix_len[a] < tk.ROW)
+    if room_done.any():
+        _room_from_row(slots, a[room_done], lo, span)
+    # --- the intersection check, for slots that just completed a furniture object
+    done_obj = furn_attr & (q % tk.ROW == tk.ROW - 1)
+    if done_obj.any():
+        _accept_or_reject(slots, cache, a[done_obj], options, lo, span, stats, book, may_fork)
+
+
+class _Shared:
+    """Key/value states that the variations of one floor plan (a group) share, computed once.
+
+    Every variation starts with the same forced prefix (room, doors, windows): its cache and the
+    first category's logits are kept when the first slot of the group has decoded it, and later
+    slots of the group start from a copy. With arg-max attributes an object is a function of the
+    tokens before it and its category, so an object accepted at a place (its tokens before and
+    its category) is kept too — its attribute tokens, the cache of its six positions, the next
+    category's logits — and a slot that draws the same category at the same place copies it
+    instead of decoding it (a rejected object never gets here; known failures are the memo's).
+    The copied states are the ones the slot would compute itself, so no token changes. A group's
+    states are dropped once all its layouts are made.
+    """
+
+    def __init__(self, groups: list[int], rows: bool):
+        self.groups = groups
+        self.rows_on = rows  # arg-max attributes: objects are shared too
+        self.jobs: dict[int, list[int]] = {}
+        for j, g in enumerate(groups):
+            self.jobs.setdefault(g, []).append(j)
+        self.prefixes: dict[int, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}  # group -> k, v, logits
+        self.rows: dict[tuple[int, bytes], tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]] = {}
+        self.by_group: dict[int, list[tuple[int, bytes]]] = {}
+        self.rows_copied = 0
+        self.prefixes_copied = 0
+
+    def start(self, slots: _Slots, cache: KVCache, where: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Newly assigned slots whose group's prefix is known: their cache and sequence are set to
+        the end of the prefix; returns them with the position they fill next and its logits."""
+        hit = [s_ for s_ in where.tolist() if int(slots.group[s_]) in self.prefixes]
+        if not hit:
+            return _NONE
+        idx = torch.tensor(hit, dtype=torch.long)
+        P = slots.prefix_len[idx]
+        ks, vs, ls = zip(*(self.prefixes[int(slots.group[s_])] for s_ in hit), strict=True)
+        for n, s_ in enumerate(hit):
+            p = int(P[n])
+            cache.k[:, s_, :, :p] = ks[n]
+            cache.v[:, s_, :, :p] = vs[n]
+            slots.seq[s_, :p] = slots.prefix[s_, :p]
+        slots.length[idx] = P
+        self.prefixes_copied += len(hit)
+        return idx, P.clone(), torch.stack(ls)
+
+    def record(self, slots: _Slots, cache: KVCache, a: torch.Tensor, q: torch.Tensor, lg: torch.Tensor) -> None:
+        """Keep what slots about to fill position ``q`` (their cache holds ``[0, q)``) have just
+        decoded: a group's prefix, or an accepted arg-max object ending at ``q - 1``."""
+        if not bool((q % tk.ROW == 0).any()):
+            return
+        P = slots.prefix_len[a]
+        at_prefix = (q == P) & (P % tk.ROW == 0)
+        for n in at_prefix.nonzero().squeeze(-1).tolist():
+            s_, g, p = int(a[n]), int(slots.group[a[n]]), int(q[n])
+            if g not in self.prefixes:
+                self.prefixes[g] = (cache.k[:, s_, :, :p].clone(), cache.v[:, s_, :, :p].clone(), lg[n].clone())
+        if not self.rows_on:
+            return
+        ended = (q % tk.ROW == 0) & (q - tk.ROW >= P) & (slots.job[a] >= 0)
+        ended &= _FURNITURE[slots.seq[a, (q - tk.ROW).clamp_min(0)]]
+        for n in ended.nonzero().squeeze(-1).tolist():
+            s_, g, p = int(a[n]), int(slots.group[a[n]]), int(q[n])
+            key = (g, slots.seq[s_, : p - tk.ROW + 1].numpy().tobytes())
+            if key in self.rows:
+                continue
+            self.rows[key] = (slots.seq[s_, p - tk.ROW + 1 : p].clone(), cache.k[:, s_, :, p - tk.ROW : p].clone(),
+                              cache.v[:, s_, :, p - tk.ROW : p].clone(), lg[n].clone())  # fmt: skip
+            self.by_group.setdefault(g, []).append(key)
+
+    def follow(self, slots: _Slots, cache: KVCache, a: torch.Tensor, q: torch.Tensor, lo: torch.Tensor,
+               span: torch.Tensor, book: _Book) -> tuple[torch.Tensor, ...]:  # fmt: skip
+        """Slots of ``a`` that have just drawn at ``q`` a category whose object is known at this
+        place take the object (accepted, as it was) and stand before the next category; returns
+        them with that position and its logits."""
+        if not self.rows_on or not self.rows:
+            return _NONE
+        c = slots.seq[a, q]
+        cand = (q % tk.ROW == 0) & (slots.length[a] == q + 1) & (slots.job[a] >= 0) & _FURNITURE[c]
+        cand &= q + tk.ROW < tk.SEQ_LEN
+        hit, found = [], []
+        for n in cand.nonzero().squeeze(-1).tolist():
+            s_, p = int(a[n]), int(q[n])
+            if s_ in book.chains:
+                continue
+            got = self.rows.get((int(slots.group[s_]), slots.seq[s_, : p + 1].numpy().tobytes()))
+            if got is not None:
+                hit.append(n)
+                found.append(got)
+        if not hit:
+            return _NONE
+        h = torch.tensor(hit, dtype=torch.long)
+        idx, start = a[h], q[h]
+        for s_, p, (toks, k, v, _) in zip(idx.tolist(), start.tolist(), found, strict=True):
+            slots.seq[s_, p + 1 : p + tk.ROW] = toks
+            cache.k[:, s_, :, p : p + tk.ROW] = k
+            cache.v[:, s_, :, p : p + tk.ROW] = v
+        slots.length[idx] = start + tk.ROW
+        box, cat = _row_boxes(slots, idx, lo, span)
+        _accept(slots, idx, box, cat, book)
+        self.rows_copied += len(hit)
+        return idx, start + tk.ROW, torch.stack([f[3] for f in found])
+
+    def forget_finished(self, results: list[JobResult | None]) -> None:
+        for g in [g for g in self.prefixes.keys() | self.by_group.keys()
+                  if all(results[j] is not None for j in self.jobs[g])]:  # fmt: skip
+            self.prefixes.pop(g, None)
+            for key in self.by_group.pop(g, []):
+                del self.rows[key]
 
 
 def _next_uniforms(slots: _Slots, idx: torch.Tensor, k: int) -> tuple[torch.Tensor, np.ndarray]:
@@ -417,7 +621,7 @@ def _groups(jobs: list[Job]) -> list[int]:
 
 
 def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int], groups: list[int],
-            model: LayoutTransformer) -> None:  # fmt: skip
+            model: LayoutTransformer, rooms: dict[int, torch.Tensor]) -> None:  # fmt: skip
     now = time.perf_counter()
     for s, job, jid, group in zip(where.tolist(), jobs, ids, groups, strict=True):
         n = len(job.prefix)
@@ -449,8 +653,13 @@ def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int],
         slots.started[s] = now
         slots.steps[s] = 0
     if slots.room is not None:
-        masks = torch.stack([j.mask for j in jobs])
-        slots.room[where] = model.encode_room(masks.to(next(model.parameters()).dtype))
+        # each floor plan encoded on its own, once: a convolution's rounding depends on the batch it
+        # runs in, and a layout must not depend on which jobs happened to start beside it
+        dtype = next(model.parameters()).dtype
+        for job, group in zip(jobs, groups, strict=True):
+            if group not in rooms:
+                rooms[group] = model.encode_room(job.mask.unsqueeze(0).to(dtype))[0]
+        slots.room[where] = torch.stack([rooms[g] for g in groups])
 
 
 def _room_from_row(slots: _Slots, idx: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> None:
@@ -657,13 +866,7 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
 def _check(slots: _Slots, idx: torch.Tensor, options: DecodeOptions, lo: torch.Tensor, span: torch.Tensor,
            stats: DecodeStats, book: _Book) -> torch.Tensor:  # fmt: skip
     """Check the objects that end the slots ``idx`` and accept those that pass; (R,) bool failed."""
-    start = slots.length[idx] - tk.ROW
-    rows = slots.seq[idx.unsqueeze(1), start.unsqueeze(1) + torch.arange(tk.ROW)]  # (R, 6)
-    vals = lo + rows[:, 1:].double() / (tk.VALUE_BINS - 1) * span  # theta, x, y, w, d (float64)
-    world = torch.stack([vals[:, 1] + slots.centre[idx, 0], vals[:, 2] + slots.centre[idx, 1],
-                         vals[:, 3], vals[:, 4], vals[:, 0]], -1)  # fmt: skip
-    box = world.to(torch.float32)  # what a layout file read back gives the collision check
-    cat = rows[:, 0]
+    box, cat = _row_boxes(slots, idx, lo, span)
     if options.intersection_check:
         t0 = time.perf_counter()
         fails = new_object_fails(box, cat, slots.boxes[idx], slots.cats[idx], slots.count[idx],
@@ -674,6 +877,16 @@ def _check(slots: _Slots, idx: torch.Tensor, options: DecodeOptions, lo: torch.T
         fails = torch.zeros(len(idx), dtype=torch.bool)
     _accept(slots, idx[~fails], box[~fails], cat[~fails], book)  # forks too: a winning fork keeps its object
     return fails
+
+
+def _row_boxes(slots: _Slots, idx: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The world boxes (R, 5) float32 and categories (R,) of the objects that end the slots ``idx``."""
+    start = slots.length[idx] - tk.ROW
+    rows = slots.seq[idx.unsqueeze(1), start.unsqueeze(1) + torch.arange(tk.ROW)]  # (R, 6)
+    vals = lo + rows[:, 1:].double() / (tk.VALUE_BINS - 1) * span  # theta, x, y, w, d (float64)
+    world = torch.stack([vals[:, 1] + slots.centre[idx, 0], vals[:, 2] + slots.centre[idx, 1],
+                         vals[:, 3], vals[:, 4], vals[:, 0]], -1)  # fmt: skip
+    return world.to(torch.float32), rows[:, 0]  # float32: what a layout file read back gives the collision check
 
 
 def _accept(slots: _Slots, ok: torch.Tensor, box: torch.Tensor, cat: torch.Tensor, book: _Book) -> None:

@@ -137,18 +137,22 @@ class Attention(nn.Module):
         return self.resid_drop(self.c_proj(y.transpose(1, 2).reshape(B, T, C)))
 
     def step(self, x: torch.Tensor, layer: int, cache: KVCache, pos: torch.Tensor, span: int,
-             hidden: torch.Tensor) -> torch.Tensor:  # fmt: skip
+             hidden: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
         """One new token per slot at position ``pos`` (B,): x (B, 1, C) -> (B, 1, C).
 
         Only the first ``span`` cache positions (the longest slot) are read; ``hidden`` (B, 1, 1, span)
-        is True where a key lies beyond the slot's own position.
+        is True where a key lies beyond the slot's own position. ``rows``: the cache slots fed
+        (default: every slot, in order).
         """
         B, _, C = x.shape
         q, k, v = self._heads(x)  # (B, H, 1, hd)
-        rows = torch.arange(B, device=x.device)
-        cache.k[layer, rows, :, pos] = k[:, :, 0]
-        cache.v[layer, rows, :, pos] = v[:, :, 0]
-        keys, values = cache.k[layer, :, :, :span], cache.v[layer, :, :, :span]  # (B, H, span, hd)
+        idx = torch.arange(B, device=x.device) if rows is None else rows
+        cache.k[layer, idx, :, pos] = k[:, :, 0]
+        cache.v[layer, idx, :, pos] = v[:, :, 0]
+        if rows is None:
+            keys, values = cache.k[layer, :, :, :span], cache.v[layer, :, :, :span]  # (B, H, span, hd)
+        else:
+            keys, values = cache.k[layer, rows, :, :span], cache.v[layer, rows, :, :span]
         att = (q @ keys.transpose(-1, -2)) * (1.0 / math.sqrt(C // self.n_head))  # (B, H, 1, span)
         att = att.masked_fill(hidden, float("-inf")).softmax(-1)
         return self.c_proj((att @ values).transpose(1, 2).reshape(B, 1, C))
@@ -180,8 +184,8 @@ class Block(nn.Module):
         return x + self.mlp(self.ln_2(x))
 
     def step(self, x: torch.Tensor, layer: int, cache: KVCache, pos: torch.Tensor, span: int,
-             hidden: torch.Tensor) -> torch.Tensor:  # fmt: skip
-        x = x + self.attn.step(self.ln_1(x), layer, cache, pos, span, hidden)
+             hidden: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+        x = x + self.attn.step(self.ln_1(x), layer, cache, pos, span, hidden, rows)
         return x + self.mlp(self.ln_2(x))
 
 
@@ -305,11 +309,12 @@ class LayoutTransformer(nn.Module):
 
     @torch.no_grad()
     def step(self, tokens: torch.Tensor, pos: torch.Tensor, cache: KVCache,
-             room: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
+             room: torch.Tensor | None = None, rows: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
         """Decode one token per slot: tokens (B,) at positions pos (B,) -> next-token logits (B, vocab).
 
         Every slot attends to its own cache up to its own position, so slots at different lengths
-        (after roll-backs) decode side by side. ``room`` (B, 5, C) for floor-plan models.
+        (after roll-backs) decode side by side. ``room`` (B, 5, C) for floor-plan models. ``rows``
+        (B,): the cache slots the tokens belong to, when only some slots are fed (default: all).
         """
         idx = torch.where(tokens == tk.STOP, torch.full_like(pos, tk.PAD_INDEX_ID), pos % tk.ROW)
         x = self._embed(tokens, pos, idx).unsqueeze(1)  # (B, 1, C)
@@ -322,7 +327,7 @@ class LayoutTransformer(nn.Module):
         span = int(pos.max()) + 1
         hidden = (torch.arange(span, device=pos.device).unsqueeze(0) > pos.unsqueeze(1)).view(len(pos), 1, 1, span)
         for i, block in enumerate(self.h):
-            x = block.step(x, i, cache, pos, span, hidden)
+            x = block.step(x, i, cache, pos, span, hidden, rows)
         return self.lm_head(self.ln_f(x))[:, 0]
 
     def num_parameters(self) -> int:

@@ -13,6 +13,7 @@ failures of one object the layout restarts (shared/FORMATS.md §1).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -104,8 +105,9 @@ class LayoutEnhancerSampler:
             raise EvalkitError(f"n must not be negative, got {n}")
         jobs, meta = [], []
         for i, cond in enumerate(conditions):
+            job = self._job(cond, 0) if n else None  # the variations differ only in their random stream
             for v in range(n):
-                jobs.append(self._job(cond, _variation_seed(seed, cond.id, v)))
+                jobs.append(dataclasses.replace(job, key=_variation_seed(seed, cond.id, v)))
                 meta.append((i, v))
         self.last_stats = dc.DecodeStats()
         results = dc.decode(self.ckpt.model, self.ckpt.bounds, jobs, self.options, self.last_stats)

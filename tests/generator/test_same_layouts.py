@@ -1,16 +1,19 @@
 """The same seed gives the same layouts as the decoder gave before prefix sharing: the hashes of a
 small run's layout files are pinned (taken with the decoder that decoded every token of every
-variation), for the checked and unchecked sampler, arg-max and nucleus attributes, floor-plan and
-token-conditioned models, few and many slots.
+variation, except where noted at PINNED), for the checked and unchecked sampler, arg-max and
+nucleus attributes, floor-plan and token-conditioned models, few and many slots.
 
-The model is built here from a fixed seed (not a shipped demo checkpoint, which is retrained now
-and then): a random tiny model whose stop, bed and wardrobe logits are raised, so variations
-repeat one another's category paths, objects collide, are re-drawn and layouts restart."""
+The models do not depend on the shipped demo checkpoints (which are retrained now and then): a
+tiny model trained for a few minutes on synthetic bedrooms, kept as a fixture
+(tests/fixtures/tiny-bedroom.pt), and a random tiny floor-plan model built here from a fixed seed
+whose stop, bed and wardrobe logits are raised, so variations repeat one another's category paths,
+objects collide, are re-drawn and layouts restart."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import pytest
 import torch
@@ -21,6 +24,8 @@ from evalkit.generator import tokens as tk
 from evalkit.generator.model import LayoutTransformer, preset
 from evalkit.generator.sampler import LayoutEnhancerSampler, sample_to_folder
 from evalkit.layout import CATEGORY_ID
+
+FIXTURE = Path(__file__).parent.parent / "fixtures" / "tiny-bedroom.pt"
 
 
 def _checkpoint(path, floor_plan: bool):
@@ -50,19 +55,32 @@ def _digest(folder) -> str:
     return h.hexdigest()
 
 
+pytestmark = pytest.mark.slow
+
 PINNED = {
-    ("tokens", True, "argmax", 8): "754ecf00acaf923fd436afeaf49a0fc5ab942276204ba178b2d8a027e38190d9",
-    ("tokens", True, "argmax", 64): "e36a26bf81d9c27413a746e58439312c162c97be244828f6b25edc5f59704b39",
-    ("tokens", False, "argmax", 16): "33a5f3de49ae3528a0fed2396de8ccc7fcb947fda53396d0347270f69ec198e8",
-    ("tokens", True, "nucleus", 16): "ab403467713295ce710a318f5b5710922c54c875e17291831dc6266bb5562417",
-    ("floor_plan", True, "argmax", 64): "8e6173f7f0dcd13675ffec171fa4f309e935366bce6a7b770ba5e45fac8efe04",
+    ("trained", True, "argmax", 8): "bf7bcbce8c8a94d558a0db5222d55d2521906caeb78a2ace06fcaac1774bce29",
+    ("trained", True, "argmax", 64): "bf7bcbce8c8a94d558a0db5222d55d2521906caeb78a2ace06fcaac1774bce29",
+    ("trained", False, "argmax", 16): "31027bb9ca2e0ed3f10fded555661ee9c6d26ea12e5bbc6a04216117d3e3613d",
+    ("trained", True, "nucleus", 16): "998b82f4e184fae8407d730ebd8e240957ac1ba709f09121cad5f5c946e4f617",
+    # the decoder before prefix sharing gave another file here (e36a26bf...): with spare slots, a next
+    # attempt started ahead whose first draw was the stop token could decode on past it, so four layouts
+    # had wrong rejection counts and two a wrong gave_up. The naive decoder of test_decode.py and the same
+    # run in 8 slots both give this one.
+    ("tokens", True, "argmax", 64): "754ecf00acaf923fd436afeaf49a0fc5ab942276204ba178b2d8a027e38190d9",
+    # before, a floor-plan model's layouts depended on the slot count (8 slots 01a34685..., 64 slots
+    # 8e6173f7...): the floor-plan encoder ran over whichever jobs started together, and a convolution
+    # rounds differently in different batches. Each plan is now encoded on its own, as the naive
+    # decoder does, and every slot count gives this file.
+    ("floor_plan", True, "argmax", 8): "d73a3c07505aad297a2e794b9d2cccd3dae6e489d36c8cdd80f64bb673a299d1",
+    ("floor_plan", True, "argmax", 64): "d73a3c07505aad297a2e794b9d2cccd3dae6e489d36c8cdd80f64bb673a299d1",
 }
 
 
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory):
     d = tmp_path_factory.mktemp("pinned")
-    return {"tokens": _checkpoint(d / "tokens.pt", False), "floor_plan": _checkpoint(d / "plan.pt", True)}
+    return {"trained": FIXTURE, "tokens": _checkpoint(d / "tokens.pt", False),
+            "floor_plan": _checkpoint(d / "plan.pt", True)}
 
 
 @pytest.mark.parametrize("kind,check,attributes,slots", list(PINNED))
