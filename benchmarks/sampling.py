@@ -1,14 +1,17 @@
-"""Sampling speed with the intersection check against without it: 1,000 room-conditioned layouts
-(50 synthetic validation floor plans x 20 variations) from the same model, both in one run.
+"""Sampling speed with the intersection check against without it, each with prefix sharing on and
+off: 1,000 room-conditioned layouts (50 synthetic validation floor plans x 20 variations) from the
+same model, all four in one run, alternating.
 
     .venv/bin/python benchmarks/sampling.py [--checkpoint demo-full] [--rooms 50] [--n 20]
 
-Target: checked at most 2x the cost of unchecked. (The paper: 1.653 s vs 0.027 s per layout, 61x.)
+Targets: checked at most 1.3x the cost of unchecked (the paper: 1.653 s vs 0.027 s per layout,
+61x); prefix sharing changes no layout (checked here token for token) and saves time in both.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import platform
 import time
@@ -39,41 +42,61 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     conditions = [lay.condition() for lay in synthetic.generate("bedroom", args.rooms, split="val", seed=0)]
-    samplers = {check: LayoutEnhancerSampler(args.checkpoint, intersection_check=check, batch_size=args.batch_size)
-                for check in (False, True)}  # fmt: skip
-    cfg = samplers[True].ckpt.config
+    samplers = {(check, share): LayoutEnhancerSampler(args.checkpoint, intersection_check=check,
+                                                      batch_size=args.batch_size)
+                for check in (False, True) for share in (False, True)}  # fmt: skip
+    for (_, share), smp in samplers.items():
+        smp.options = dataclasses.replace(smp.options, share_prefixes=share)
+    cfg = samplers[True, True].ckpt.config
     print(
         f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-        f"torch {torch.__version__} with {torch.get_num_threads()} threads"
+        f"torch {torch.__version__} with {torch.get_num_threads()} threads, load average "
+        f"{', '.join(f'{x:.1f}' for x in os.getloadavg())} at the start"
     )
     print(
         f"model: {args.checkpoint} ({cfg.n_layer} layers x {cfg.n_embd}, room "
         f"{'floor plan' if cfg.floor_plan else 'tokens'}); {args.rooms} floor plans x {args.n} = "
         f"{args.rooms * args.n} layouts, {args.batch_size} decoded side by side"
     )
-    best: dict[bool, float] = {}
-    layouts: dict[bool, list] = {}
+    best: dict[tuple[bool, bool], float] = {}
+    layouts: dict[tuple[bool, bool], list] = {}
     stats = {}
-    for _ in range(args.repeats):  # alternate, so a busy neighbour slows both alike
-        for check in (False, True):
-            dt, lays = run(samplers[check], conditions, args.n, args.seed)
-            if dt < best.get(check, float("inf")):
-                best[check], layouts[check], stats[check] = dt, lays, samplers[check].last_stats
+    for _ in range(args.repeats):  # alternate, so a busy neighbour slows all alike
+        for key in samplers:
+            dt, lays = run(samplers[key], conditions, args.n, args.seed)
+            if dt < best.get(key, float("inf")):
+                best[key], layouts[key], stats[key] = dt, lays, samplers[key].last_stats
     for check in (False, True):
-        lays = layouts[check]
+        same = [(a.objects, a.meta["rejected"], a.meta["attempts"]) for a in layouts[check, True]] == [
+            (b.objects, b.meta["rejected"], b.meta["attempts"]) for b in layouts[check, False]]
+        if not same:
+            raise SystemExit(f"prefix sharing changed the {'checked' if check else 'unchecked'} layouts")
+    for key in samplers:
+        check, share = key
+        lays = layouts[key]
         rep = collisions.check(to_batch(lays))
         bad = int((rep.colliding() | (rep.min_inside < collisions.MIN_INSIDE)).sum())
         objs = sum(len(lay.objects) for lay in lays) / len(lays)
-        st = stats[check]
+        st = stats[key]
         restarted = sum(lay.meta["attempts"] > 1 for lay in lays) / len(lays)
         rejected = sum(lay.meta["rejected"] for lay in lays) / len(lays)
         extra = (f", {rejected:.2f} objects re-sampled per layout, {restarted:.1%} of layouts restarted, "
                  f"{st.ahead} attempts decoded ahead, check {st.check_seconds:.2f} s" if check else "")  # fmt: skip
-        print(f"  {'checked  ' if check else 'unchecked'}: {len(lays) / best[check]:7.1f} layouts/s "
-              f"({best[check]:.2f} s, {st.steps} decoding steps{extra}); {objs:.1f} objects per layout; "
+        shared = (f"; shared: {st.shared_prefixes} prefixes and {st.shared_rows} objects copied" if share else "")
+        print(f"  {'checked  ' if check else 'unchecked'} sharing {'on ' if share else 'off'}: "
+              f"{len(lays) / best[key]:7.1f} layouts/s ({best[key]:.2f} s, {st.steps} steps, {st.fed} tokens fed"
+              f"{shared}{extra}); {objs:.1f} objects per layout; "
               f"re-checked by evalkit.collisions: {bad / len(lays):.1%} break the rule")  # fmt: skip
-    ratio = best[True] / best[False]
-    print(f"ratio checked / unchecked: {ratio:.2f}x (target <= 2x: {'meets' if ratio <= 2 else 'MISSES'}; paper 61x)")
+    print("layouts with sharing on and off: identical (objects, rejections, attempts), checked and unchecked")
+    for check in (False, True):
+        name = "checked" if check else "unchecked"
+        print(f"prefix sharing, {name}: {best[check, False] / best[check, True]:.2f}x faster "
+              f"({best[check, False]:.2f} s -> {best[check, True]:.2f} s)")
+    for share in (True, False):
+        ratio = best[True, share] / best[False, share]
+        verdict = "meets" if ratio <= 1.3 else "MISSES"
+        print(f"ratio checked / unchecked, sharing {'on' if share else 'off'}: {ratio:.2f}x"
+              + (f" (target <= 1.3x: {verdict}; paper 61x)" if share else ""))
 
 
 if __name__ == "__main__":

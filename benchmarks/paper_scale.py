@@ -1,0 +1,155 @@
+"""The paper's scale on synthetic rooms, end to end: ``evalkit pipeline`` from a clean run folder
+with 289 floor plans x 20 variations, the four variants of our generator + the unchecked one +
+retrieval + random, 50 study sets rendered at 256² and 512², the simulated study, its analysis and
+the report. Prints each stage's time and the total.
+
+    .venv/bin/python benchmarks/paper_scale.py [--checkout DIR ...] [--rounds 1] [--rooms 289] ...
+
+With several ``--checkout`` (e.g. this one and a ``git worktree`` of an older commit), each round
+runs every checkout once, alternating, each from a clean folder, so that load from elsewhere on
+the machine hits them alike; the table then has one column per checkout (best round) and the
+ratios. Each checkout runs its own code (``python -m evalkit`` in that directory).
+
+Target (2 cores, otherwise idle): at most 8 minutes in all.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+CONFIG = """[run]
+name = "paper-scale"
+seed = 0
+
+[data]
+kind = "synthetic"
+room_type = "bedroom"
+split = "val"
+rooms = {rooms}
+train_rooms = 500
+
+[generate]
+variations = {variations}
+workers = {workers}
+batch = 12
+
+[sources.layoutenhancer-full]
+sampler = "layoutenhancer"
+checkpoint = "demo-full"
+
+[sources.layoutenhancer-loss-only]
+sampler = "layoutenhancer"
+checkpoint = "demo-loss-only"
+
+[sources.layoutenhancer-weight-only]
+sampler = "layoutenhancer"
+checkpoint = "demo-weight-only"
+
+[sources.layoutenhancer-baseline]
+sampler = "layoutenhancer"
+checkpoint = "demo-baseline"
+
+[sources.layoutenhancer-full-nocheck]
+sampler = "layoutenhancer"
+checkpoint = "demo-full"
+intersection_check = false
+filter = false
+
+[sources.retrieval]
+sampler = "retrieval"
+
+[sources.random]
+sampler = "random"
+filter = false
+
+[filter]
+threshold = 0.2
+
+[render]
+frames = 36
+sizes = [{sizes}]
+
+[study]
+methods = ["layoutenhancer-full", "layoutenhancer-loss-only", "layoutenhancer-weight-only",
+           "layoutenhancer-baseline", "retrieval"]
+sets = {sets}
+seed = 0
+workers = 10
+repetitions = 3
+
+[pipeline]
+render = true
+study = "simulate"
+"""
+
+STAGE = re.compile(r"^\[\d+/\d+\] (.+): done in ([0-9.]+) s$")
+
+
+def run_once(checkout: Path, config: str, workers: int) -> tuple[dict[str, float], float]:
+    """Run the pipeline of ``checkout`` in a fresh folder; (stage -> seconds, wall seconds)."""
+    tmp = Path(tempfile.mkdtemp(prefix="paper-scale-"))
+    try:
+        cfg = tmp / "paper-scale.toml"
+        cfg.write_text(config)
+        env = {**os.environ, "PYTHONPATH": str(checkout)}
+        t0 = time.perf_counter()
+        argv = [sys.executable, "-m", "evalkit", "pipeline", str(cfg), "--out", str(tmp / "run")]
+        argv += ["--workers", str(workers)]
+        proc = subprocess.run(argv, cwd=checkout, env=env, capture_output=True, text=True)
+        wall = time.perf_counter() - t0
+        if proc.returncode != 0:
+            tail = (proc.stdout + proc.stderr)[-3000:]
+            raise SystemExit(f"{checkout}: pipeline failed (exit status {proc.returncode}):\n{tail}")
+        stages = {m.group(1): float(m.group(2)) for m in map(STAGE.match, proc.stdout.splitlines()) if m}
+        return stages, wall
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkout", type=Path, action="append", help="evalkit checkouts to run (default: this one)")
+    ap.add_argument("--rounds", type=int, default=1)
+    ap.add_argument("--rooms", type=int, default=289)
+    ap.add_argument("--variations", type=int, default=20)
+    ap.add_argument("--sets", type=int, default=50)
+    ap.add_argument("--sizes", default="256, 512")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    checkouts = [c.resolve() for c in (args.checkout or [Path(__file__).resolve().parent.parent])]
+    config = CONFIG.format(rooms=args.rooms, variations=args.variations, sets=args.sets, sizes=args.sizes,
+                           workers=args.workers)  # fmt: skip
+    print(f"{args.rooms} floor plans x {args.variations} variations, 7 sources, {args.sets} study sets rendered "
+          f"at {args.sizes}; {os.cpu_count()} CPUs, {args.workers} workers; load average "
+          f"{', '.join(f'{x:.1f}' for x in os.getloadavg())} at the start")  # fmt: skip
+    best: dict[Path, tuple[dict[str, float], float]] = {}
+    for r in range(args.rounds):
+        for c in checkouts:
+            stages, wall = run_once(c, config, args.workers)
+            print(f"round {r + 1}, {c}: {wall:.1f} s "
+                  f"(load average {os.getloadavg()[0]:.1f} at the end)", flush=True)  # fmt: skip
+            if c not in best or wall < best[c][1]:
+                best[c] = (stages, wall)
+    names = list(dict.fromkeys(n for stages, _ in best.values() for n in stages))
+    width = max(len(n) for n in [*names, "total (wall)"]) + 2
+    print(f"\n{'stage':<{width}}" + "".join(f"{str(c)[-28:]:>30}" for c in checkouts)
+          + ("   ratio first / others" if len(checkouts) > 1 else ""))  # fmt: skip
+    for n in [*names, "total (wall)"]:
+        vals = [best[c][1] if n == "total (wall)" else best[c][0].get(n, float("nan")) for c in checkouts]
+        ratios = "".join(f"{v / vals[0]:>10.2f}x" for v in vals[1:]) if len(vals) > 1 and vals[0] else ""
+        print(f"{n:<{width}}" + "".join(f"{v:>29.1f}s" for v in vals) + f"   {ratios}")
+    total = best[checkouts[0]][1]
+    print(f"\n{checkouts[0]}: {total / 60:.1f} min in all (target <= 8 min on an otherwise idle machine: "
+          f"{'meets' if total <= 480 else 'MISSES'})")
+
+
+if __name__ == "__main__":
+    main()
