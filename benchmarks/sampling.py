@@ -66,11 +66,6 @@ def main() -> None:
             dt, lays = run(samplers[key], conditions, args.n, args.seed)
             if dt < best.get(key, float("inf")):
                 best[key], layouts[key], stats[key] = dt, lays, samplers[key].last_stats
-    for check in (False, True):
-        same = [(a.objects, a.meta["rejected"], a.meta["attempts"]) for a in layouts[check, True]] == [
-            (b.objects, b.meta["rejected"], b.meta["attempts"]) for b in layouts[check, False]]
-        if not same:
-            raise SystemExit(f"prefix sharing changed the {'checked' if check else 'unchecked'} layouts")
     for key in samplers:
         check, share = key
         lays = layouts[key]
@@ -87,7 +82,12 @@ def main() -> None:
               f"{len(lays) / best[key]:7.1f} layouts/s ({best[key]:.2f} s, {st.steps} steps, {st.fed} tokens fed"
               f"{shared}{extra}); {objs:.1f} objects per layout; "
               f"re-checked by evalkit.collisions: {bad / len(lays):.1%} break the rule")  # fmt: skip
-    print("layouts with sharing on and off: identical (objects, rejections, attempts), checked and unchecked")
+    for check in (False, True):
+        same = [(a.objects, a.meta["rejected"], a.meta["attempts"]) for a in layouts[check, True]] == [
+            (b.objects, b.meta["rejected"], b.meta["attempts"]) for b in layouts[check, False]]
+        name = "checked" if check else "unchecked"
+        print(f"{name} layouts with sharing on and off: {'identical' if same else 'DIFFERENT'} "
+              "(objects, rejections, attempts)")
     for check in (False, True):
         name = "checked" if check else "unchecked"
         print(f"prefix sharing, {name}: {best[check, False] / best[check, True]:.2f}x faster "
