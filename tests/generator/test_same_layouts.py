@@ -49,7 +49,7 @@ def _digest(folder) -> str:
         h.update(f.name.encode())
         for line in f.read_text().splitlines():
             rec = json.loads(line)
-            rec["meta"].pop("time_s")
+            rec["meta"].pop("time_s", None)  # no longer written: timings go to the log
             rec["meta"].pop("checkpoint")
             h.update(json.dumps(rec, sort_keys=True).encode())
     return h.hexdigest()
