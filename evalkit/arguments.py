@@ -8,15 +8,30 @@ from __future__ import annotations
 
 import argparse
 
+MAX_COUNT = 10_000_000  # no count on evalkit's command line means more; a larger one is a typo
 
-def positive_int(text: str) -> int:
+
+def positive_int(text: str, maximum: int = MAX_COUNT) -> int:
+    """A count within 1..``maximum``."""
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text[:40]!r}") from None
     if value <= 0:
         raise argparse.ArgumentTypeError(f"must be positive, got {value}")
+    if value > maximum:
+        raise argparse.ArgumentTypeError(f"must be at most {maximum:,}, got {text[:40]}")
     return value
+
+
+def count_up_to(maximum: int):
+    """An argument type: a count within 1..``maximum`` (for counts with a tighter sane bound)."""
+
+    def parse(text: str) -> int:
+        return positive_int(text, maximum)
+
+    parse.__name__ = "count"
+    return parse
 
 
 def share(text: str) -> float:

@@ -14,7 +14,8 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from evalkit.arguments import Parser, positive_int
+from evalkit.arguments import Parser, count_up_to, positive_int
+from evalkit.config import MAX_ROOMS
 from evalkit.errors import EvalkitError
 
 
@@ -29,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     dsub = data.add_subparsers(dest="data_command", required=True, parser_class=Parser)
     s = dsub.add_parser("synth", help="procedural bedrooms and living rooms (the embedded default)")
     s.add_argument("--room-type", default="bedroom")
-    s.add_argument("--rooms", type=positive_int, default=100)
+    s.add_argument("--rooms", type=count_up_to(MAX_ROOMS), default=100)
     s.add_argument("--split", default="val")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--out", required=True, type=Path)
@@ -65,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser("demo", help="the main job on the embedded synthetic rooms")
     dm.add_argument("--out", type=Path, default=Path("runs/demo"))
-    dm.add_argument("--rooms", type=positive_int, default=200)
+    dm.add_argument("--rooms", type=count_up_to(MAX_ROOMS), default=200)
     dm.add_argument("--plots", type=int, default=12, help="plan images to write")
     dm.add_argument("--seed", type=int, default=0)
     dm.set_defaults(func=cmd_demo)

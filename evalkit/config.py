@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from evalkit.errors import EvalkitError, InputError
+from evalkit.errors import EvalkitError, InputError, OptionError
 from evalkit.run import GROUND_TRUTH, load_toml
 
 DATA_KINDS = ("synthetic", "jsonl", "threedfront")
@@ -212,7 +212,10 @@ def check_section(section: Section) -> dict[str, Any]:
     section.check_keys(spec.keys)
     out = {k: section.take(k, key) for k, key in spec.keys.items() if key is not None}
     if spec.check is not None:
-        spec.check(section)
+        try:
+            spec.check(section)
+        except OptionError as exc:  # the owner's parser named the key: name its line too
+            raise section.error(exc.key, exc.message) from None
     return out
 
 

@@ -11,6 +11,19 @@ class EvalkitError(Exception):
     """A problem with the user's input, configuration or environment (exit status 2)."""
 
 
+class OptionError(EvalkitError):
+    """A bad value of one option of a config section, found by the section's owner; ``where`` names
+    the file (and section). The run-config checker turns it into an :class:`InputError` that names
+    the line of the key as well."""
+
+    def __init__(self, where: object, key: str, message: str, section: str | None = None):
+        self.where, self.key, self.message, self.section = str(where), key, message, section
+        super().__init__(f"{where}: [{section}] {key}: {message}" if section else f"{where}: {key}: {message}")
+
+    def __reduce__(self):
+        return (type(self), (self.where, self.key, self.message, self.section))
+
+
 class InputError(EvalkitError):
     """Bad content in an input file, located by file, line and field.
 

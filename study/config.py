@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from evalkit.config import register_section, unknown
-from evalkit.errors import EvalkitError
+from evalkit.errors import EvalkitError, OptionError
 
 SANDBOX_SUBMIT = "https://workersandbox.mturk.com/mturk/externalSubmit"
 PRODUCTION_SUBMIT = "https://www.mturk.com/mturk/externalSubmit"
@@ -90,7 +90,7 @@ def parse_study_config(section: dict[str, Any] | None, where: str = "config.toml
     out: dict[str, Any] = {}
 
     def bad(key: str, message: str) -> EvalkitError:
-        return EvalkitError(f"{where}: [study] {key}: {message}")
+        return OptionError(where, key, message, section="study")
 
     for key, value in section.items():
         if key not in known:

@@ -60,10 +60,10 @@ CONFIGS = {
     "unknown-section.toml": ":6: unknown section '[studdy]' (did you mean '[study]'?)",
     "unknown-top-key.toml": ":1: name: a key outside any [section]",
     "study-typo.toml": ":7: study.worker: unknown key 'worker' (did you mean 'workers'?)",
-    "study-sets-huge.toml": ": [study] sets: must be <= 100000",
+    "study-sets-huge.toml": ":7: study.sets: must be <= 100000",
     "render-typo.toml": ":7: render.frame: unknown key 'frame' (did you mean 'frames'?)",
-    "render-frames-huge.toml": " [render]: frames: must be within 1..3600",
-    "render-size-huge.toml": " [render]: sizes: sizes must be even numbers of pixels within 16..4096",
+    "render-frames-huge.toml": ":7: render.frames: must be within 1..3600",
+    "render-size-huge.toml": ":7: render.sizes: sizes must be even numbers of pixels within 16..4096",
     "pipeline-typo.toml": ":7: pipeline.study: must be one of simulate, collect, local, none, got 'simulated' "
                           "(did you mean 'simulate'?)",
     "ground-truth-other-sampler.toml": ":5: sources.ground-truth.sampler: the source 'ground-truth' is the data set's",
@@ -152,3 +152,31 @@ def test_hostile_manifest(tmp_path, capsys, ground_truth, name, command):
     line = _one_line(capsys)
     assert f"manifest.json{MANIFESTS[name]}" in line and line.endswith("remove it to start the run afresh")
     assert sorted(p.relative_to(run) for p in run.rglob("*")) == before
+
+
+def test_a_bad_render_or_study_key_names_its_line(tmp_path, capsys):
+    # their owners' parsers find the problem; the run-config checker names the line of the key
+    cfg = tmp_path / "lines.toml"
+    body = '[data]\nrooms = 2\n\n[sources.random]\nsampler = "random"\n\n[render]\nframez = 12\n\n[study]\nsets = 3\n'
+    cfg.write_text(body)
+    assert main(["pipeline", str(cfg), "--out", str(tmp_path / "run")]) == 2
+    assert _one_line(capsys).endswith(f"{cfg}:8: render.framez: unknown key 'framez' (did you mean 'frames'?)")
+    cfg.write_text(body.replace("framez = 12", "frames = 12").replace("sets = 3", "sets = -3"))
+    assert main(["pipeline", str(cfg), "--out", str(tmp_path / "run")]) == 2
+    assert _one_line(capsys).endswith(f"{cfg}:11: study.sets: must be positive, got -3")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["data", "synth", "--rooms", "99999999999999", "--out", "x.jsonl"], "--rooms: must be at most 100,000"),
+    (["render", "x.jsonl", "--out", "r", "--frames", "100000"], "--frames: must be at most 3,600"),
+    (["score", "x.jsonl", "--out", "s.csv", "--batch-size", "9" * 400], "--batch-size: must be at most 10,000,000"),
+])  # fmt: skip
+def test_command_line_counts_are_bounded(tmp_path, monkeypatch, capsys, argv, message):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0], err
+    assert list(tmp_path.iterdir()) == []

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from evalkit.config import register_section, unknown
-from evalkit.errors import EvalkitError, InputError
+from evalkit.errors import EvalkitError, InputError, OptionError
 from evalkit.executor import Executor, worker_state
 from evalkit.layout import Layout, parse_layout, read_layouts
 from evalkit.run import RunFolder, choose_study_sets, file_names, layout_id, within
@@ -69,7 +69,7 @@ class RenderOptions:
         from evalkit.render.offscreen import STYLES
 
         def bad(key: str, msg: str) -> EvalkitError:
-            return EvalkitError(f"{where}: {key}: {msg}")
+            return OptionError(where, key, msg)
 
         if not self.sizes:
             raise bad("sizes", "needs at least one size")
@@ -115,7 +115,7 @@ class RenderOptions:
             if key == "size":  # one size is a common way to say it
                 key, value = "sizes", [value]
             if key not in types:
-                raise EvalkitError(f"{where}: {unknown('key', key, ['size', *types])}")
+                raise OptionError(where, key, unknown("key", key, ["size", *types]))
             kw[key] = _coerce(key, value, where)
             if key in ("future_dir", "model_info", "cache_dir") and base is not None and kw[key]:
                 kw[key] = str((base / kw[key]).resolve()) if not os.path.isabs(kw[key]) else kw[key]
@@ -139,7 +139,7 @@ register_section("render", {"size": None, **{f.name: None for f in fields(Render
 
 def _coerce(key: str, value: Any, where: str) -> Any:
     def bad(expected: str) -> EvalkitError:
-        return EvalkitError(f"{where}: {key}: must be {expected}, got {json.dumps(value)}")
+        return OptionError(where, key, f"must be {expected}, got {json.dumps(value)}")
 
     if key in ("frames", "crf", "top_size"):
         if isinstance(value, bool) or not isinstance(value, int):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from evalkit.arguments import positive_int
+from evalkit.arguments import count_up_to, positive_int
 from evalkit.errors import EvalkitError
 
 
@@ -28,7 +28,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, help="output folder (for a layouts file)")
     p.add_argument("--workers", type=positive_int, default=1, help="local worker processes (default 1)")
     p.add_argument("--scheduler", help="Dask scheduler address (tcp://host:8786) instead of local workers")
-    p.add_argument("--frames", type=positive_int, help="frames per orbit (default 36)")
+    p.add_argument("--frames", type=count_up_to(3600),  # evalkit.render.batch.MAX_FRAMES
+                   help="frames per orbit (default 36)")
     p.add_argument("--size", type=_even_size, nargs="+", dest="sizes", metavar="PX",
                    help="square frame sizes; the first is the primary (default 256 512)")  # fmt: skip
     p.add_argument("--elevation", type=float, help="camera elevation in degrees (default 45)")

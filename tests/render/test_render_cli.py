@@ -120,7 +120,7 @@ def test_run_folder_errors_are_one_line(tmp_path, capsys):
     run.config_path.write_text(text + "colour = 'red'\n")
     assert main(["render", str(run.root)]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "config.toml [render]: unknown key 'colour'" in err
+    assert len(err.splitlines()) == 1 and "config.toml [render]: colour: unknown key 'colour'" in err
     run.config_path.write_text(text.replace("frames = 3", "frames = 'many'"))
     assert main(["render", str(run.root)]) == 2
     assert "frames: must be a whole number" in capsys.readouterr().err
