@@ -65,7 +65,7 @@ ensure_venv() {
 
 if [ "$job" = demo ]; then
   ensure_apt ${APT_DEMO[@]+"${APT_DEMO[@]}"}
-  ensure_venv render
+  ensure_venv "render,metrics"  # the demo renders and computes the field's metrics
   exec .venv/bin/evalkit pipeline configs/demo.toml "$@"
 else
   ensure_apt ${APT_TEST[@]+"${APT_TEST[@]}"}
