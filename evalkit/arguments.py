@@ -34,14 +34,26 @@ def count_up_to(maximum: int):
     return parse
 
 
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text[:40]!r}") from None
+
+
 def share(text: str) -> float:
     """A share within (0, 1], such as an overlap threshold."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    value = _number(text)
     if not 0 < value <= 1:  # NaN fails this too
         raise argparse.ArgumentTypeError(f"must be within (0, 1], got {text}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """A share within [0, 1], where none at all is allowed (e.g. simulated careless workers)."""
+    value = _number(text)
+    if not 0 <= value <= 1:  # NaN fails this too
+        raise argparse.ArgumentTypeError(f"must be within [0, 1], got {text}")
     return value
 
 

@@ -7,18 +7,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from evalkit.arguments import Parser, port, positive_int
+from evalkit.arguments import Parser, fraction, port, positive_int
 from evalkit.errors import EvalkitError
-
-
-def _share(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
-    if not 0 <= v <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {v}")
-    return v
 
 
 def _latent(text: str) -> tuple[str, float]:
@@ -86,8 +76,8 @@ def register(subparsers) -> None:
     m.add_argument("--latent", type=_latent, action="append", default=[], metavar="METHOD=VALUE",
                    help="latent realism of a method in [-1, 1] (repeat per method)")  # fmt: skip
     m.add_argument("--noise", type=float, default=0.15, help="answer noise per showing, score units")
-    m.add_argument("--careless", type=_share, default=0.10, help="share of careless workers")
-    m.add_argument("--fast", type=_share, default=0.10, help="share of fast clickers")
+    m.add_argument("--careless", type=fraction, default=0.10, help="share of careless workers")
+    m.add_argument("--fast", type=fraction, default=0.10, help="share of fast clickers")
     m.add_argument("--workers", type=positive_int, help="workers per HIT (default: the design's)")
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--power", type=_int_list, metavar="W1,W2,...",
