@@ -5,6 +5,9 @@ never averaged), the share that gave up, bedrooms with a bed, the category KL(gr
 and the cost of checked sampling against unchecked sampling of the same model.
 
     .venv/bin/python benchmarks/demo_models.py [--rooms 200] [--n 20] [--ratio-rooms 50]
+        [--variants full baseline] [--no-references] [--restart avoid|repeat] [--max-restarts 20]
+
+(--variants and --no-references split the table over processes, one per core.)
 
 Targets (the demo models' brief): full's interval below baseline's without overlap; gave up <= 1 %;
 a bed in every bedroom; KL <= 0.05; checked <= 2x unchecked.
@@ -73,6 +76,10 @@ def main() -> None:
     ap.add_argument("--train-rooms", type=int, default=2000, help="training rooms retrieval draws from")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--variants", nargs="+", default=list(ck.DEMO_VARIANTS), choices=ck.DEMO_VARIANTS)
+    ap.add_argument("--no-references", action="store_true", help="leave out the ground truth and retrieval rows")
+    ap.add_argument("--restart", default="avoid", choices=("avoid", "repeat"), help="the sampler's restart rule")
+    ap.add_argument("--max-restarts", type=int, default=20)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     val = synthetic.generate("bedroom", args.rooms, split="val", seed=0)
@@ -82,12 +89,13 @@ def main() -> None:
           f"checked/unchecked timed on {min(args.ratio_rooms, len(val))} floor plans x {args.n}")  # fmt: skip
     print(f"{'source':<14}{'val CE':>8}{'mean ergo [80% CI]':>26}{'gave up':>15}{'beds':>9}{'KL':>8}"
           f"{'checked/unchecked':>18}")  # fmt: skip
-    print(row("ground truth", "", val, truth, ""))
-    retrieval = RetrievalSampler(synthetic.generate("bedroom", args.train_rooms, split="train", seed=0))
-    print(row("retrieval", "", timed(retrieval, conditions, args.n, args.seed)[1], truth, ""))
+    if not args.no_references:
+        print(row("ground truth", "", val, truth, ""))
+        retrieval = RetrievalSampler(synthetic.generate("bedroom", args.train_rooms, split="train", seed=0))
+        print(row("retrieval", "", timed(retrieval, conditions, args.n, args.seed)[1], truth, ""))
     few = conditions[: args.ratio_rooms]
-    for variant in ck.DEMO_VARIANTS:
-        sampler = LayoutEnhancerSampler(f"demo-{variant}")
+    for variant in args.variants:
+        sampler = LayoutEnhancerSampler(f"demo-{variant}", restart=args.restart, max_restarts=args.max_restarts)
         free = LayoutEnhancerSampler(f"demo-{variant}", intersection_check=False)
         order = sampler.ckpt.training.get("config", {}).get("order", "random")  # the order it was trained in
         data = LayoutData(val, sampler.ckpt.bounds, sampler.ckpt.config, order)
@@ -98,7 +106,7 @@ def main() -> None:
         for _ in range(2):
             t_on = min(t_on, timed(sampler, few, args.n, args.seed)[0])
             t_off = min(t_off, timed(free, few, args.n, args.seed)[0])
-        print(row(variant, f"{val_ce:.4f}", lays, truth, f"{t_on / t_off:.2f}x"))
+        print(row(variant, f"{val_ce:.4f}", lays, truth, f"{t_on / t_off:.2f}x"), flush=True)
 
 
 if __name__ == "__main__":

@@ -67,6 +67,11 @@ class DecodeOptions:
     ``intersection_check``: the rule of :mod:`evalkit.collisions` (and ``min_inside`` inside the
     room) after each object; ``max_attempts``: failures of one object before the layout restarts;
     ``max_restarts``: restarts before a layout keeps the objects accepted so far and stops;
+    ``restart``: what a restart knows of the attempts before it — ``avoid``: each attempt that
+    ended leaves its dead end behind (the last object it had accepted, at its place), and the
+    layout's later attempts do not draw that category after the same tokens again; ``repeat``:
+    nothing (with arg-max attributes a restart then often walks into the same dead end: the first
+    objects' places are functions of their categories);
     ``share_prefixes``: compute what variations of one floor plan share once (no layout changes;
     off only to measure what it saves).
     """
@@ -75,7 +80,8 @@ class DecodeOptions:
     attributes: str = "argmax"
     intersection_check: bool = True
     max_attempts: int = 20
-    max_restarts: int = 5
+    max_restarts: int = 20
+    restart: str = "avoid"
     threshold: float = collisions.THRESHOLD
     min_inside: float = collisions.MIN_INSIDE
     slots: int = 256
@@ -129,6 +135,7 @@ class DecodeStats:
     fed: int = 0  # tokens run through the model (a token shared by several slots counts once)
     shared_prefixes: int = 0  # slots that started from a copy of their floor plan's decoded prefix
     shared_rows: int = 0  # objects copied from another variation or attempt instead of decoded
+    dead_ends: int = 0  # objects a restarted attempt left as dead ends for the attempts after it
     compactions: list[int] = field(default_factory=list)
     busy: list[int] = field(default_factory=list)  # slots in use at each step
 
@@ -248,6 +255,7 @@ class _Slots:
         self.count = torch.zeros(n, dtype=torch.long)
         self.n_fixed_furniture = torch.zeros(n, dtype=torch.long)
         self.failed = torch.zeros(n, V, dtype=torch.bool)  # categories known to fail at the current object
+        self.dead = torch.zeros(n, V, dtype=torch.bool)  # categories an earlier attempt found a dead end at
         self.group = torch.zeros(n, dtype=torch.long)  # jobs of one group decode the same sequences alike
         self.vertices = torch.zeros(n, v_max, 2)
         self.centre = torch.zeros(n, 2, dtype=torch.float64)
@@ -336,7 +344,9 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
             stats.compactions.append(len(keep))
             active = slots.job != FREE
         # the tail: layouts that restarted decode their next attempt in a spare slot meanwhile
+        # (not when restarts avoid their dead ends: an attempt then depends on where the one before ended)
         ahead = queue >= len(jobs) and options.intersection_check and bool(slots.attempt.max() > 0)
+        ahead &= options.restart == "repeat"
         if ahead and _start_ahead(slots, cache, book, options, stats):
             active = slots.job != FREE
             n_active = int(active.sum())
@@ -448,8 +458,8 @@ def _advance(slots: _Slots, cache: KVCache, a: torch.Tensor, q: torch.Tensor, lg
     furn_attr = ~forced & ~is_cat & _FURNITURE[row_cat]
     use_argmax = furn_attr if options.attributes == "argmax" else torch.zeros_like(furn_attr)
     need_draw = ~forced & ~use_argmax
-    allowed = torch.where(is_cat.unsqueeze(1), torch.where(slots.fixed[a].unsqueeze(1), cat_fixed, cat_free),
-                          values_ok)  # fmt: skip
+    cat_ok = torch.where(slots.fixed[a].unsqueeze(1), cat_fixed, cat_free) & ~slots.dead[a]
+    allowed = torch.where(is_cat.unsqueeze(1), cat_ok, values_ok)
     tok = torch.where(forced, slots.prefix[a, q.clamp(max=tk.SEQ_LEN)], torch.zeros_like(q))
     if use_argmax.any():
         am = lg[:, : tk.VALUE_BINS].argmax(-1)
@@ -636,6 +646,7 @@ def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int],
             t[s] = 0
         slots.gave_up[s] = False
         slots.failed[s] = False
+        slots.dead[s] = False
         slots.group[s] = group
         if job.fixed_boxes is not None and len(job.fixed_boxes):
             k = len(job.fixed_boxes)
@@ -702,6 +713,8 @@ class _Book:
         self.waiting: dict[int, dict[int, JobResult]] = {}  # job -> {finished attempt: its result}
         self.highest = np.zeros(n_jobs, dtype=np.int64)  # the job's latest attempt started
         self.chains: dict[int, _Chain] = {}  # parent slot -> its speculative retries
+        # (group, layout key) -> {tokens before a place: categories a restarted attempt found a dead end at}
+        self.dead: dict[tuple[int, int], dict[bytes, torch.Tensor]] = {}
 
     def restarted(self, slots: _Slots, job: int, attempt: int, rejected: int) -> None:
         self.restarts.setdefault(job, {})[attempt] = rejected
@@ -737,6 +750,29 @@ class _Book:
                     out[n] = got
         return out
 
+    def dead_at(self, slots: _Slots, idx: torch.Tensor, place: torch.Tensor) -> torch.Tensor:
+        """(R, V) the categories the slots' layouts found a dead end at, at position ``place``."""
+        out = torch.zeros(len(idx), tk.VOCAB_SIZE, dtype=torch.bool)
+        if self.dead:
+            for n, (s_, p) in enumerate(zip(idx.tolist(), place.tolist(), strict=True)):
+                ends = self.dead.get((int(slots.group[s_]), int(slots.job_key[s_])))
+                got = ends.get(slots.seq[s_, :p].numpy().tobytes()) if ends else None
+                if got is not None:
+                    out[n] = got
+        return out
+
+    def dead_end(self, slots: _Slots, s_: int, start: int) -> None:
+        """Slot ``s_``'s attempt ends at the object that starts at ``start``: the object before it
+        (when the attempt placed one) is where it went wrong, and the layout's later attempts do not
+        draw its category after the same tokens again. Kept per layout (a layout's group and key)."""
+        p = start - tk.ROW
+        if p < int(slots.prefix_len[s_]):
+            return
+        ends = self.dead.setdefault((int(slots.group[s_]), int(slots.job_key[s_])), {})
+        mask = ends.setdefault(slots.seq[s_, :p].numpy().tobytes(), torch.zeros(tk.VOCAB_SIZE, dtype=torch.bool))
+        mask[int(slots.seq[s_, p])] = True
+        self.stats.dead_ends += 1
+
     def remember(self, slots: _Slots, idx: torch.Tensor, place: torch.Tensor) -> None:
         """Keep the slots' failures at ``place`` for every later visit of the same place."""
         if self.memo:
@@ -759,6 +795,7 @@ def _new_attempt(slots: _Slots, idx: torch.Tensor, attempt: torch.Tensor, book: 
     slots.rejected[idx] = 0
     slots.fails[idx] = 0
     slots.failed[idx] = book.known_at(slots, idx, slots.prefix_len[idx])
+    slots.dead[idx] = book.dead_at(slots, idx, slots.prefix_len[idx])
     slots.count[idx] = slots.n_fixed_furniture[idx]
 
 
@@ -898,6 +935,7 @@ def _accept(slots: _Slots, ok: torch.Tensor, box: torch.Tensor, cat: torch.Tenso
     slots.count[ok] += 1
     slots.fails[ok] = 0
     slots.failed[ok] = book.known_at(slots, ok, slots.length[ok])
+    slots.dead[ok] = book.dead_at(slots, ok, slots.length[ok])
 
 
 def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], options: DecodeOptions,
@@ -918,7 +956,8 @@ def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], opti
         k = options.max_attempts + 1 - assumed  # draws before the failures would force a restart
         u, counters = _next_uniforms(slots, torch.tensor([s_]), k)
         counters = counters[0]
-        cand = nucleus(slots.cat_logits[s_ : s_ + 1], cat_fixed.unsqueeze(0), options.top_p, u)[0].tolist()
+        allowed = (cat_fixed & ~slots.dead[s_]).unsqueeze(0)
+        cand = nucleus(slots.cat_logits[s_ : s_ + 1], allowed, options.top_p, u)[0].tolist()
         seen = set(slots.failed[s_].nonzero().squeeze(-1).tolist()) | {int(slots.seq[s_, pos])}
         items: list[tuple[str, int, int, int]] = []
         for j, c in enumerate(cand):
@@ -1019,6 +1058,8 @@ def _end_attempts(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, options
             slots.length[s_] = p + 1
             slots.gave_up[s_] = True
             continue
+        if options.restart == "avoid":
+            book.dead_end(slots, s_, p)
         book.restarted(slots, j, a, int(slots.rejected[s_]))
         if int(slots.job[s_]) == FREE:  # the layout was made by a later attempt that had finished
             continue
@@ -1043,8 +1084,8 @@ def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.T
     """
     values_ok, cat_free, cat_fixed = _allowed_tables()
     is_cat = pos % tk.ROW == 0
-    allowed = torch.where(is_cat.unsqueeze(1), torch.where(slots.fixed[idx].unsqueeze(1), cat_fixed, cat_free),
-                          values_ok)  # fmt: skip
+    cat_ok = torch.where(slots.fixed[idx].unsqueeze(1), cat_fixed, cat_free) & ~slots.dead[idx]
+    allowed = torch.where(is_cat.unsqueeze(1), cat_ok, values_ok)
     R = len(idx)
     k = torch.ones(R, dtype=torch.long)
     if fails is not None:

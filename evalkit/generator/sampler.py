@@ -8,7 +8,11 @@ roll-back); each (condition, variation) has its own random stream derived from t
 
 With the check on, an object that breaks the intersection rule (or lies less than 80 % inside the
 room) is rolled back and its category drawn again from the same nucleus; after ``max_attempts``
-failures of one object the layout restarts (shared/FORMATS.md §1).
+failures of one object the layout restarts (shared/FORMATS.md §1). A restart does not walk into the
+dead end of the attempt before it (``restart = "avoid"``): the last object that attempt had placed
+is not drawn again after the same tokens (with arg-max attributes the first objects' places are
+functions of their categories, so a plain restart would mostly repeat them); ``"repeat"`` restarts
+knowing nothing, as evalkit did before.
 """
 
 from __future__ import annotations
@@ -43,7 +47,9 @@ class LayoutEnhancerSampler:
     (``demo-full``, ``demo-baseline``, ``demo-weight-only``, ``demo-loss-only``). ``top_p``: nucleus
     mass for categories (and room/door/window attributes when generated); ``attributes``:
     ``argmax`` (default) or ``nucleus`` for the furniture's attributes; ``intersection_check``,
-    ``max_attempts`` (failures of one object before the layout restarts), ``max_restarts``;
+    ``max_attempts`` (failures of one object before the layout restarts), ``max_restarts``,
+    ``restart`` (``avoid``: a restart does not redraw the dead end of the attempt before it;
+    ``repeat``);
     ``batch_size``: layouts decoded side by side; ``name``: the source name in layout ids
     (default ``layoutenhancer-<variant>`` from the checkpoint's training metadata).
 
@@ -57,9 +63,9 @@ class LayoutEnhancerSampler:
     """
 
     def __init__(self, checkpoint: str = "demo-full", top_p: float = 0.9, intersection_check: bool = True,
-                 max_attempts: int = 20, attributes: str = "argmax", max_restarts: int = 5, batch_size: int = 256,
+                 max_attempts: int = 20, attributes: str = "argmax", max_restarts: int = 20, batch_size: int = 256,
                  threads: int | None = None, name: str | None = None, min_values: str | None = None,
-                 max_values: str | None = None, room_mode: str | None = None):  # fmt: skip
+                 max_values: str | None = None, room_mode: str | None = None, restart: str = "avoid"):  # fmt: skip
         if not 0 < float(top_p) <= 1:
             raise EvalkitError(f"layoutenhancer: top_p must be in (0, 1], got {top_p}")
         if attributes not in ("argmax", "nucleus"):
@@ -67,6 +73,8 @@ class LayoutEnhancerSampler:
         for key, val in (("max_attempts", max_attempts), ("batch_size", batch_size)):
             if not isinstance(val, int) or isinstance(val, bool) or val < 1:
                 raise EvalkitError(f"layoutenhancer: {key} must be a positive integer, got {val!r}")
+        if restart not in ("avoid", "repeat"):
+            raise EvalkitError(f"layoutenhancer: restart must be avoid or repeat, got {restart!r}")
         if not isinstance(max_restarts, int) or max_restarts < 0:
             raise EvalkitError(f"layoutenhancer: max_restarts must be a non-negative integer, got {max_restarts!r}")
         if threads:
@@ -75,7 +83,7 @@ class LayoutEnhancerSampler:
         self.ckpt = ck.load(checkpoint, min_values=min_values, max_values=max_values, room_mode=room_mode)
         self.options = dc.DecodeOptions(top_p=float(top_p), attributes=attributes,
                                         intersection_check=bool(intersection_check), max_attempts=max_attempts,
-                                        max_restarts=max_restarts, slots=batch_size)  # fmt: skip
+                                        max_restarts=max_restarts, slots=batch_size, restart=restart)  # fmt: skip
         # what a reference checkpoint does not record, so its layouts say how they were made
         imported = self.ckpt.training
         self.provenance = {k: imported[k] for k in ("min_values", "max_values") if k in imported}

@@ -5,7 +5,9 @@ decoder that recomputes the whole sequence at every step."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -125,6 +127,12 @@ def naive(model, bounds, job, opt):
     seq, P = job.prefix.tolist(), len(job.prefix)
     key, draws, fails, restarts, rejected = job.key, 0, 0, 0, 0
     boxes, cats = [], []
+    dead: dict[tuple[int, ...], set[int]] = {}  # tokens before a place -> categories a restart found a dead end at
+
+    def cats_allowed(place):
+        ok = cat_fixed.clone()
+        ok[list(dead.get(tuple(seq[:place]), ()))] = False
+        return ok
 
     def logits_now():
         with torch.no_grad():
@@ -143,7 +151,7 @@ def naive(model, bounds, job, opt):
             cat_logits = lg
             if q == P:
                 prefix_logits = lg
-            tok = draw(lg, cat_fixed)
+            tok = draw(lg, cats_allowed(q))
             tok = tk.STOP if q >= 126 else tok
             seq.append(tok)
             if tok == tk.STOP:
@@ -177,6 +185,8 @@ def naive(model, bounds, job, opt):
         if fails > opt.max_attempts:  # the attempt ends: give up after the last one, else start the next
             if restarts == opt.max_restarts:
                 return seq[:start] + [tk.STOP], rejected, restarts
+            if opt.restart == "avoid" and start - 6 >= P:  # the last object it placed led nowhere
+                dead.setdefault(tuple(seq[: start - 6]), set()).add(seq[start - 6])
             restarts += 1
             fails = 0
             key = int(dc.attempt_keys(np.array([job.key], dtype=np.uint64), np.array([restarts]))[0])
@@ -184,32 +194,41 @@ def naive(model, bounds, job, opt):
             boxes, cats = [], []
             seq = seq[:P]
             cat_logits = prefix_logits
-            tok = draw(prefix_logits, cat_fixed)
+            tok = draw(prefix_logits, cats_allowed(P))
         else:
             seq = seq[:start]
-            tok = draw(cat_logits, cat_fixed)
+            tok = draw(cat_logits, cats_allowed(start))
         seq.append(tok)
         if tok == tk.STOP:
             return seq, rejected, restarts
 
 
 @pytest.mark.parametrize(
-    "floor_plan,slots,attempts,restarts",
-    [(False, 3, 5, 1), (True, 2, 5, 1), (False, 40, 5, 1), (False, 40, 2, 4), (True, 20, 1, 6)],
+    "floor_plan,slots,attempts,restarts,restart",
+    [
+        (False, 3, 5, 1, "avoid"),
+        (True, 2, 5, 1, "avoid"),
+        (False, 40, 5, 1, "avoid"),
+        (False, 40, 2, 4, "avoid"),
+        (True, 20, 1, 6, "avoid"),
+        (False, 3, 5, 1, "repeat"),
+        (False, 40, 2, 4, "repeat"),
+    ],
 )
-def test_the_batched_engine_decodes_exactly_what_a_naive_decoder_does(floor_plan, slots, attempts, restarts):
+def test_the_batched_engine_decodes_exactly_what_a_naive_decoder_does(floor_plan, slots, attempts, restarts, restart):
     """With fewer slots than layouts, slots are reused; with more, spare slots decode speculative
-    retries and the next attempts of layouts that restarted; with few attempts, layouts restart
-    and give up — whatever happens, every layout is what the one-token-at-a-time rules give."""
+    retries (and, when restarts do not depend on the attempts before them, the next attempts of
+    layouts that restarted); with few attempts, layouts restart and give up — whatever happens,
+    every layout is what the one-token-at-a-time rules give."""
     model = _model(floor_plan)
     bounds = tk.Bounds((-3.0, -3.0, 0.1, 0.05), (3.0, 3.0, 6.0, 6.0))
-    opt = dc.DecodeOptions(max_attempts=attempts, max_restarts=restarts, slots=slots)
+    opt = dc.DecodeOptions(max_attempts=attempts, max_restarts=restarts, slots=slots, restart=restart)
     jobs = _jobs(bounds, model, n=4)
     stats = dc.DecodeStats()
     results = dc.decode(model, bounds, jobs, opt, stats)
     assert stats.rejected > 0 and stats.checks > 0 and stats.known_repeats > 0  # roll-backs happened
     assert stats.forks > 0 if slots > len(jobs) else True
-    if slots > len(jobs) and restarts > 1:  # attempts decoded side by side, and some dropped
+    if slots > len(jobs) and restarts > 1 and restart == "repeat":  # attempts decoded side by side, some dropped
         assert stats.ahead > 0 and stats.cancelled > 0
     for job, res in zip(jobs, results, strict=True):
         seq, rejected, restarts = naive(model, bounds, job, opt)
@@ -250,3 +269,24 @@ def test_variations_of_one_condition_share_what_failed_where_without_changing_a_
         assert (r.rejected, r.attempts) == (one.rejected, one.attempts) == (rejected, restarts + 1)
     assert dc._groups(jobs) == [0] * 4 + [1] * 4
     assert together.rejected == alone.rejected and together.checks < alone.checks
+
+
+@pytest.mark.parametrize("slots", [4, 64])
+def test_restarts_that_avoid_their_dead_ends_decode_what_the_naive_rules_give(slots):
+    """A small trained model (tests/fixtures/tiny-bedroom.pt) places its first objects and then
+    gets stuck, so its restarts leave dead ends behind (the random test model only ever fails at
+    its first object): the engine, slots reused or spare slots forking, gives the naive decoder's
+    layouts, counts and attempts."""
+    from evalkit.generator.sampler import LayoutEnhancerSampler
+
+    s = LayoutEnhancerSampler(str(Path(__file__).parent.parent / "fixtures" / "tiny-bedroom.pt"))
+    conditions = [lay.condition() for lay in synthetic.generate("bedroom", 3, split="val", seed=3)]
+    jobs = [dataclasses.replace(s._job(c, 0), key=100 + 7 * i + v) for i, c in enumerate(conditions) for v in range(3)]
+    opt = dc.DecodeOptions(max_attempts=2, max_restarts=3, slots=slots)
+    stats = dc.DecodeStats()
+    results = dc.decode(s.ckpt.model, s.ckpt.bounds, jobs, opt, stats)
+    assert stats.dead_ends > 0
+    for job, res in zip(jobs, results, strict=True):
+        seq, rejected, restarts = naive(s.ckpt.model, s.ckpt.bounds, job, opt)
+        assert res.tokens.tolist() == seq
+        assert (res.rejected, res.attempts) == (rejected, restarts + 1)

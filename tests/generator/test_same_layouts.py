@@ -86,7 +86,9 @@ def ckpts(tmp_path_factory):
 @pytest.mark.parametrize("kind,check,attributes,slots", list(PINNED))
 def test_the_same_seed_gives_the_pinned_layout_files(ckpts, tmp_path, kind, check, attributes, slots):
     conditions = [lay.condition() for lay in synthetic.generate("bedroom", 5, split="val", seed=3)]
+    # restart="repeat": the rule these files were made with (a restart that avoids the dead end before
+    # it changes the layouts that restarted, by design; tests/generator/test_decode.py checks it)
     s = LayoutEnhancerSampler(str(ckpts[kind]), intersection_check=check, attributes=attributes, max_attempts=4,
-                              max_restarts=2, batch_size=slots)  # fmt: skip
+                              max_restarts=2, batch_size=slots, restart="repeat")  # fmt: skip
     sample_to_folder(s, conditions, 8, seed=21, out=tmp_path)
     assert _digest(tmp_path) == PINNED[(kind, check, attributes, slots)]

@@ -1,7 +1,8 @@
 """The demo report's ergonomic headline, recomputed by hand from scores.csv, sets.csv and the layouts'
 gave_up flags, equals headline.json and what the page prints. A smaller run of the demo's own
-sources (the shipped demo models, retrieval, the random sentinel), so that some layouts give up.
-It depends on the demo checkpoints' exact outputs only through needing at least one gave-up layout."""
+sources (the shipped demo models, retrieval, the random sentinel), the models without restarts so
+that some layouts give up; it depends on the demo checkpoints' exact outputs only through needing at
+least one of them."""
 
 from __future__ import annotations
 
@@ -35,9 +36,11 @@ batch = 8
 [sources.layoutenhancer-full]
 sampler = "layoutenhancer"
 checkpoint = "demo-full"
+max_restarts = 0  # no restarts, so that some layouts give up (with them, the demo models rarely do)
 [sources.layoutenhancer-baseline]
 sampler = "layoutenhancer"
 checkpoint = "demo-baseline"
+max_restarts = 0
 [sources.retrieval]
 sampler = "retrieval"
 [sources.random]
