@@ -131,7 +131,7 @@ def cmd_data_threedfront(args: argparse.Namespace) -> int:
 
 def cmd_score(args: argparse.Namespace) -> int:
     from evalkit import scoring
-    from evalkit.layout import read_layouts
+    from evalkit.layout_bulk import read_columns
 
     if args.layouts.is_dir():
         from evalkit.stages import score_run
@@ -140,12 +140,12 @@ def cmd_score(args: argparse.Namespace) -> int:
         return 0
     if args.out is None:
         raise EvalkitError("score LAYOUTS.jsonl needs --out scores.csv")
-    layouts = read_layouts(args.layouts)  # validates everything before any output exists
+    layouts = read_columns(args.layouts)  # validates everything before any output exists
     t0 = time.perf_counter()
-    df = scoring.score_table(layouts, batch_size=args.batch_size)
+    df = scoring.score_columns(layouts, batch_size=args.batch_size)
     dt = time.perf_counter() - t0
     scoring.write_scores(df, args.out)
-    gave_up = [bool(lay.meta.get("gave_up", False)) for lay in layouts]
+    gave_up = [bool(meta.get("gave_up", False)) for meta in layouts.metas]
     title = f"{args.layouts}: {len(df)} layouts" + (f", {sum(gave_up)} gave up" if any(gave_up) else "")
     print(scoring.format_summary(scoring.summary(df, gave_up=gave_up if any(gave_up) else None), title))
     print(f"scored in {dt:.2f} s; wrote {args.out}")

@@ -264,32 +264,46 @@ _LOOP_VERTICES = 32  # up to here the plain loop is faster than numpy's per-call
 _PAIR_CHUNK = 1 << 16
 
 
-def _self_intersection_vectorised(v: Sequence[tuple[float, float]]) -> tuple[int, int] | None:
+def _pairs_cross(p1, p2, p3, p4):
+    """numpy: whether closed segments ``p1p2`` and ``p3p4`` share a point, elementwise over arrays
+    ``(..., 2)``, by :func:`_segments_cross`'s arithmetic."""
     import numpy as np
 
     def orient(a, b, c):
-        val = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+        val = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (c[..., 0] - a[..., 0])
         return np.where(np.abs(val) < 1e-12, 0.0, np.sign(val))
 
     def on_seg(a, b, c):
-        return ((np.minimum(a[:, 0], b[:, 0]) - 1e-12 <= c[:, 0]) & (c[:, 0] <= np.maximum(a[:, 0], b[:, 0]) + 1e-12)
-                & (np.minimum(a[:, 1], b[:, 1]) - 1e-12 <= c[:, 1])
-                & (c[:, 1] <= np.maximum(a[:, 1], b[:, 1]) + 1e-12))  # fmt: skip
+        return ((np.minimum(a[..., 0], b[..., 0]) - 1e-12 <= c[..., 0])
+                & (c[..., 0] <= np.maximum(a[..., 0], b[..., 0]) + 1e-12)
+                & (np.minimum(a[..., 1], b[..., 1]) - 1e-12 <= c[..., 1])
+                & (c[..., 1] <= np.maximum(a[..., 1], b[..., 1]) + 1e-12))  # fmt: skip
 
-    n = len(v)
+    o1, o2, o3, o4 = orient(p1, p2, p3), orient(p1, p2, p4), orient(p3, p4, p1), orient(p3, p4, p2)
+    proper = (o1 != o2) & (o3 != o4) & (o1 != 0) & (o2 != 0) & (o3 != 0) & (o4 != 0)
+    touch = ((o1 == 0) & on_seg(p1, p2, p3)) | ((o2 == 0) & on_seg(p1, p2, p4)) | \
+        ((o3 == 0) & on_seg(p3, p4, p1)) | ((o4 == 0) & on_seg(p3, p4, p2))  # fmt: skip
+    return proper | touch
+
+
+def _edge_pairs(n: int):
+    """The pairs ``(i, j)`` of non-neighbouring edges of an ``n``-gon, in the loop's order: by i, then j."""
+    import numpy as np
+
+    first, second = np.triu_indices(n, k=2)
+    keep = ~((first == 0) & (second == n - 1))
+    return first[keep], second[keep]
+
+
+def _self_intersection_vectorised(v: Sequence[tuple[float, float]]) -> tuple[int, int] | None:
+    import numpy as np
+
     start = np.asarray(v, dtype=np.float64)
     end = np.roll(start, -1, axis=0)  # edge k runs from vertex k to vertex k + 1
-    first, second = np.triu_indices(n, k=2)  # in the loop's order: by i, then by j
-    keep = ~((first == 0) & (second == n - 1))
-    first, second = first[keep], second[keep]
+    first, second = _edge_pairs(len(v))
     for s in range(0, len(first), _PAIR_CHUNK):
         i, j = first[s : s + _PAIR_CHUNK], second[s : s + _PAIR_CHUNK]
-        p1, p2, p3, p4 = start[i], end[i], start[j], end[j]
-        o1, o2, o3, o4 = orient(p1, p2, p3), orient(p1, p2, p4), orient(p3, p4, p1), orient(p3, p4, p2)
-        proper = (o1 != o2) & (o3 != o4) & (o1 != 0) & (o2 != 0) & (o3 != 0) & (o4 != 0)
-        touch = ((o1 == 0) & on_seg(p1, p2, p3)) | ((o2 == 0) & on_seg(p1, p2, p4)) | \
-            ((o3 == 0) & on_seg(p3, p4, p1)) | ((o4 == 0) & on_seg(p3, p4, p2))  # fmt: skip
-        hit = np.flatnonzero(proper | touch)
+        hit = np.flatnonzero(_pairs_cross(start[i], end[i], start[j], end[j]))
         if hit.size:
             return int(i[hit[0]]), int(j[hit[0]])
     return None
@@ -311,20 +325,41 @@ MAX_OBJECTS = 256
 MAX_LINE_BYTES = 16 * 2**20  # one layout's line
 
 
-def _number(value: Any, path: str, line: int, fld: str, *, limit: float, positive: bool = False,
-            unit: str = "m") -> float:  # fmt: skip
-    """``value`` as a float within ``[-limit, limit]`` (``(0, limit]`` if ``positive``)."""
+@dataclass(frozen=True)
+class NumberRule:
+    """The range a number of the file must lie in: ``[-limit, limit]``, or ``(0, limit]`` if
+    ``positive``. The one table both readers check against (:data:`OBJECT_FIELDS`, :data:`VERTEX_RULE`)."""
+
+    limit: float
+    positive: bool = False
+    unit: str = "m"
+
+
+COORD_RULE = NumberRule(COORD_LIMIT)
+SIZE_RULE = NumberRule(SIZE_LIMIT, positive=True)
+THETA_RULE = NumberRule(THETA_LIMIT, unit="radians")
+VERTEX_RULE = COORD_RULE  # each coordinate of a floor-plan vertex
+# An object's numbers, required ones in the order they are checked, then the optional height.
+OBJECT_FIELDS: dict[str, NumberRule] = {"x": COORD_RULE, "y": COORD_RULE, "w": SIZE_RULE, "d": SIZE_RULE,
+                                        "theta": THETA_RULE}  # fmt: skip
+OPTIONAL_OBJECT_FIELDS: dict[str, NumberRule] = {"h": SIZE_RULE}
+OBJECT_CATEGORIES: tuple[str, ...] = CATEGORIES[1:]  # what an object may be: the room is the floor plan
+
+
+def _number(value: Any, path: str, line: int, fld: str, rule: NumberRule) -> float:
+    """``value`` as a float within ``rule``'s range."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(path, line, fld, f"must be a number, got {json.dumps(value)[:40]}")
     if isinstance(value, float) and not math.isfinite(value):
         raise InputError(path, line, fld, f"must be finite, got {value}")
+    limit, positive = rule.limit, rule.positive
     low = 0.0 if positive else -limit
     # compared before float(), so a 400-digit integer is out of range rather than an overflow
     if not (low < value if positive else low <= value) or value > limit:
         digits = len(str(value))
         shown = f"{value:g}" if isinstance(value, float) or digits <= 24 else f"a {digits}-digit number"
         span = f"(0, {limit:g}]" if positive else f"[{-limit:g}, {limit:g}]"
-        raise InputError(path, line, fld, f"must be within {span} {unit}, got {shown}")
+        raise InputError(path, line, fld, f"must be within {span} {rule.unit}, got {shown}")
     return float(value)
 
 
@@ -332,24 +367,19 @@ def _parse_object(obj: Any, path: str, line: int, fld: str) -> Object:
     if not isinstance(obj, dict):
         raise InputError(path, line, fld, "must be an object")
     cat = obj.get("category")
-    if not isinstance(cat, str) or cat not in CATEGORY_ID or cat == "room":
-        known = ", ".join(CATEGORIES[1:])
+    if not isinstance(cat, str) or cat not in OBJECT_CATEGORIES:
+        known = ", ".join(OBJECT_CATEGORIES)
         hint = " (the room is the floor plan)" if cat == "room" else f"; known: {known}"
         raise InputError(path, line, f"{fld}.category", f"unknown category {json.dumps(cat)[:40]}{hint}")
     vals = {}
-    for key in ("x", "y", "w", "d", "theta"):
+    for key, rule in OBJECT_FIELDS.items():
         if key not in obj:
             raise InputError(path, line, f"{fld}.{key}", "missing")
-        if key == "theta":
-            vals[key] = _number(obj[key], path, line, f"{fld}.theta", limit=THETA_LIMIT, unit="radians")
-        elif key in ("w", "d"):
-            vals[key] = _number(obj[key], path, line, f"{fld}.{key}", limit=SIZE_LIMIT, positive=True)
-        else:
-            vals[key] = _number(obj[key], path, line, f"{fld}.{key}", limit=COORD_LIMIT)
-    h = obj.get("h")
-    if h is not None:
-        h = _number(h, path, line, f"{fld}.h", limit=SIZE_LIMIT, positive=True)
-    return Object(cat, h=h, **vals)
+        vals[key] = _number(obj[key], path, line, f"{fld}.{key}", rule)
+    for key, rule in OPTIONAL_OBJECT_FIELDS.items():
+        if obj.get(key) is not None:
+            vals[key] = _number(obj[key], path, line, f"{fld}.{key}", rule)
+    return Object(cat, **vals)
 
 
 def parse_layout(record: Any, path: str = "<memory>", line: int = 1) -> Layout:
@@ -376,7 +406,7 @@ def parse_layout(record: Any, path: str = "<memory>", line: int = 1) -> Layout:
         f = f"floor_plan.vertices[{i}]"
         if not isinstance(p, list) or len(p) != 2:
             raise InputError(path, line, f, f"must be an [x, y] pair, got {json.dumps(p)[:40]}")
-        verts.append((_number(p[0], path, line, f, limit=COORD_LIMIT), _number(p[1], path, line, f, limit=COORD_LIMIT)))
+        verts.append((_number(p[0], path, line, f, VERTEX_RULE), _number(p[1], path, line, f, VERTEX_RULE)))
     plan = FloorPlan(tuple(verts))
     problem = plan.problem()
     if problem:
@@ -422,8 +452,15 @@ def iter_layouts(path: str | os.PathLike) -> Iterator[Layout]:
 
 
 def read_layouts(path: str | os.PathLike) -> list[Layout]:
-    """Read and validate every layout of a file; no layouts at all, or duplicate ids, are an error."""
-    layouts = list(iter_layouts(path))
+    """Read and validate every layout of a file; no layouts at all, or duplicate ids, are an error.
+    The file is checked in bulk (:mod:`evalkit.layout_bulk`); where that path has any doubt, the
+    per-record reader (:func:`iter_layouts`) decides, and its message is the error."""
+    from evalkit.layout_bulk import read_layouts_bulk
+
+    return read_layouts_bulk(path)
+
+
+def _check_ids(path: str | os.PathLike, layouts: Sequence[Layout]) -> None:
     if not layouts:
         raise InputError(str(path), None, None, "no layouts (the file is empty or blank)")
     seen: dict[str, int] = {}
@@ -432,7 +469,6 @@ def read_layouts(path: str | os.PathLike) -> list[Layout]:
             raise InputError(str(path), None, "id",
                              f"duplicate id {json.dumps(lay.id)} (layouts {seen[lay.id] + 1} and {i + 1})")
         seen[lay.id] = i
-    return layouts
 
 
 def write_layouts(path: str | os.PathLike, layouts: Iterable[Layout]) -> Path:

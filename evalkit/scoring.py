@@ -3,14 +3,16 @@ the inside-the-room measure, computed in batches; plus the summary printed after
 
 from __future__ import annotations
 
+import csv
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
+import numpy as np
 import pandas as pd
 import torch
 
 from evalkit import collisions, ergonomics
-from evalkit.layout import Layout, to_batch
+from evalkit.layout import Layout, LayoutBatch, to_batch
 
 COLUMNS = ("id", "ergo", "ergo_raw", "E_access", "E_book", "E_tv", "E_computer", "E_work",
            "collisions", "min_inside")  # fmt: skip
@@ -19,30 +21,75 @@ COLUMNS = ("id", "ergo", "ergo_raw", "E_access", "E_book", "E_tv", "E_computer",
 def score_table(layouts: Sequence[Layout], cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT, *,
                 batch_size: int = 1024, device: torch.device | str | None = None) -> pd.DataFrame:  # fmt: skip
     """One row per layout with :data:`COLUMNS` (``E_*`` is NaN where the activity is impossible)."""
-    rows: list[dict] = []
+    batches = (to_batch(layouts[start : start + batch_size], device=device)
+               for start in range(0, len(layouts), batch_size))  # fmt: skip
+    return score_batches(batches, cfg)
+
+
+def score_columns(columns, cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT, *, batch_size: int = 1024,
+                  device: torch.device | str | None = None) -> pd.DataFrame:  # fmt: skip
+    """:func:`score_table` of a file read in bulk (:class:`evalkit.layout_bulk.LayoutColumns`),
+    padded batch by batch without a Layout object in between."""
+    return score_batches(columns.batches(batch_size, device=device), cfg)
+
+
+def score_batches(batches: Iterable[LayoutBatch], cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT) -> pd.DataFrame:
+    """The rows of :func:`score_table` for batches in order, built column by column."""
+    cols: dict[str, list] = {c: [] for c in COLUMNS}
     with torch.no_grad():
-        for start in range(0, len(layouts), batch_size):
-            batch = to_batch(layouts[start : start + batch_size], device=device)
-            recs = ergonomics.score(batch, cfg).records()
+        for batch in batches:
+            res = ergonomics.score(batch, cfg)
             rep = collisions.check(batch)
-            counts = rep.count.tolist()
-            min_in = rep.min_inside.double().tolist()
-            for rec, n, m in zip(recs, counts, min_in, strict=True):
-                rec["collisions"] = int(n)
-                rec["min_inside"] = m
-                rows.append(rec)
-    df = pd.DataFrame(rows, columns=list(COLUMNS))
-    for col in COLUMNS[1:8]:
-        df[col] = df[col].astype(float)
-    return df
+            cols["id"].extend(batch.ids)
+            cols["ergo"].append(_floats(res.ergo))
+            cols["ergo_raw"].append(_floats(res.ergo_raw))
+            for a in ergonomics.ACTIVITIES:
+                cols[f"E_{a}"].append(np.where(res.possible[a].cpu().numpy(), _floats(res.terms[a]), np.nan))
+            cols["collisions"].append(rep.count.cpu().numpy().astype(np.int64))
+            cols["min_inside"].append(_floats(rep.min_inside))
+    empty = {"collisions": np.zeros(0, np.int64)}
+    data = {c: v if c == "id" else (np.concatenate(v) if v else empty.get(c, np.zeros(0))) for c, v in cols.items()}
+    return pd.DataFrame(data, columns=list(COLUMNS))
+
+
+def _floats(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().double().numpy()
 
 
 def write_scores(df: pd.DataFrame, path) -> None:
-    """CSV with empty cells where an activity is impossible; written atomically."""
+    """CSV with empty cells where an activity is impossible; written atomically. The bytes are
+    pandas' ``to_csv(index=False, float_format="%.6g")``; columns of the kinds scores have (text,
+    whole numbers, floats) are formatted here, a column of any other kind sends the table to pandas."""
     from evalkit.io import atomic_write
 
+    cells = _csv_columns(df)
     with atomic_write(path) as fh:
-        df.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
+        if cells is None:
+            df.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
+            return
+        out = csv.writer(fh, lineterminator="\n")
+        out.writerow([str(c) for c in df.columns])
+        out.writerows(zip(*cells, strict=True))
+
+
+def _csv_columns(df: pd.DataFrame) -> list[list[str]] | None:
+    """Each column's cells as pandas would write them, or None where a column is of a kind not
+    handled here."""
+    if not df.columns.is_unique or not all(isinstance(c, str) for c in df.columns) or len(df.columns) == 0:
+        return None
+    out = []
+    for name in df.columns:
+        col = df[name]
+        numeric = isinstance(col.dtype, np.dtype)
+        if numeric and col.dtype.kind == "f":
+            out.append(["" if v != v else "%.6g" % v for v in col.tolist()])  # noqa: UP031 - pandas' own formatting
+        elif numeric and col.dtype.kind in "iu":
+            out.append([str(v) for v in col.tolist()])
+        elif (col.dtype == object or isinstance(col.dtype, pd.StringDtype)) and all(type(v) is str for v in col):
+            out.append(col.tolist())
+        else:
+            return None
+    return out
 
 
 def read_scores(path) -> pd.DataFrame:
