@@ -1,9 +1,13 @@
 """Ergonomic scoring throughput: 10,000 synthetic bedrooms scored in batches, against the same
-layouts scored one at a time through the same code, measured side by side in one run.
+layouts scored one at a time through the same code, measured side by side in one run; then
+`evalkit score FILE` end to end on the same layouts written to a file, against the reader and
+writer it had before (the per-record reader, one record dict per layout, pandas' CSV writer), each
+command's start-up measured on a one-layout file and subtracted, and where the time goes.
 
     .venv/bin/python benchmarks/ergonomics.py [--rooms 10000] [--batch-size 2048] [--single 500]
 
-Target (2 CPU cores): at least 10,000 layouts/s batched.
+Targets (2 CPU cores): at least 10,000 layouts/s batched; `evalkit score FILE` at least 20,000
+layouts/s, start-up excluded.
 """
 
 from __future__ import annotations
@@ -11,13 +15,17 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import torch
 
 from evalkit import collisions, ergonomics
 from evalkit.datasets import synthetic
-from evalkit.layout import to_batch
+from evalkit.layout import to_batch, write_layouts
 
 
 def _best(fn, repeats: int) -> float:
@@ -29,13 +37,122 @@ def _best(fn, repeats: int) -> float:
     return best
 
 
+def table_by_records(layouts, batch_size: int = 1024):
+    """scores.csv's table as it was built before, one record dict per layout (tests compare the
+    column-wise table with it)."""
+    import pandas as pd
+
+    from evalkit import scoring
+
+    rows = []
+    with torch.no_grad():
+        for start in range(0, len(layouts), batch_size):
+            batch = to_batch(layouts[start : start + batch_size])
+            rep = collisions.check(batch)
+            for rec, n, m in zip(ergonomics.score(batch).records(), rep.count.tolist(),
+                                 rep.min_inside.double().tolist(), strict=True):  # fmt: skip
+                rows.append(rec | {"collisions": int(n), "min_inside": m})
+    df = pd.DataFrame(rows, columns=list(scoring.COLUMNS))
+    for col in scoring.COLUMNS[1:8]:
+        df[col] = df[col].astype(float)
+    return df
+
+
+def old_score(path: str, out: str) -> None:
+    """`evalkit score FILE --out OUT` as it was: the per-record reader, a dict per layout, pandas' writer."""
+    from evalkit import scoring
+    from evalkit.io import atomic_write
+    from evalkit.layout_bulk import read_layouts_per_record
+
+    layouts = read_layouts_per_record(path)
+    df = table_by_records(layouts)
+    with atomic_write(out) as fh:
+        df.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
+    gave_up = [bool(lay.meta.get("gave_up", False)) for lay in layouts]
+    print(scoring.format_summary(scoring.summary(df, gave_up=gave_up if any(gave_up) else None)))
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(cmd: list[str]) -> float:
+    """Seconds one command takes, run with this checkout's evalkit on one thread (as the CLI)."""
+    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+    env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONPATH": path}
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env, cwd=ROOT)
+    return time.perf_counter() - t0
+
+
+def cli_figure(layouts, repeats: int) -> None:
+    """`evalkit score FILE` end to end, new against old, start-up subtracted; then a stage profile."""
+    from evalkit import scoring
+    from evalkit.layout_bulk import read_columns
+
+    with tempfile.TemporaryDirectory() as tmp:
+        big = write_layouts(Path(tmp) / "rooms.jsonl", layouts)
+        tiny = write_layouts(Path(tmp) / "one.jsonl", layouts[:1])
+        out = str(Path(tmp) / "scores.csv")
+        commands = {"new": [sys.executable, "-m", "evalkit", "score"],
+                    "old": [sys.executable, __file__, "--old-score"]}  # fmt: skip
+        best = {(k, f): float("inf") for k in commands for f in ("big", "tiny")}
+        for _ in range(repeats):  # interleaved, best of each
+            for k, cmd in commands.items():
+                for f, path in (("big", big), ("tiny", tiny)):
+                    best[k, f] = min(best[k, f], _run([*cmd, str(path), "--out", out]))
+        rate = {k: (len(layouts) - 1) / max(best[k, "big"] - best[k, "tiny"], 1e-9) for k in commands}
+        n = len(layouts)
+        print(f"\n`evalkit score FILE` on {n} layouts ({big.stat().st_size / 2**20:.1f} MiB), start-up subtracted:")
+        for k, label in (("old", "before (per-record reader, pandas writer)"), ("new", "after (bulk reader)")):
+            print(f"  {label:<44}{rate[k]:>10,.0f} layouts/s  ({best[k, 'big']:.2f} s - start-up "
+                  f"{best[k, 'tiny']:.2f} s)")  # fmt: skip
+        print(f"  ratio after / before: {rate['new'] / rate['old']:.1f}x")
+        verdict = "meets" if rate["new"] >= 20_000 else "MISSES"
+        print(f"  target >= 20,000 layouts/s end to end: {verdict} ({rate['new']:,.0f})")
+
+        # where the time of the new path goes, stage by stage in this process (one thread, as the CLI)
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        stages = {}
+        t0 = time.perf_counter()
+        cols = read_columns(big)
+        stages["read and validate (bulk)"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        batches = list(cols.batches(1024))
+        stages["pad into batches"] = time.perf_counter() - t0
+        with torch.no_grad():
+            t0 = time.perf_counter()
+            for b in batches:
+                ergonomics.score(b)
+            stages["ergonomic loss"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            for b in batches:
+                collisions.check(b)
+            stages["intersection rule"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        df = scoring.score_batches(batches)
+        stages["table (loss + rule + columns)"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        scoring.write_scores(df, out)
+        stages["write scores.csv"] = time.perf_counter() - t0
+        torch.set_num_threads(threads)
+        total = sum(v for k, v in stages.items() if not k.startswith("table"))
+        print("  where the time goes (one thread, in process):")
+        for k, v in stages.items():
+            share = "" if k.startswith("table") else f"{v / total:>6.0%}"
+            print(f"    {k:<34}{v:>7.3f} s {share}")
+
+
 def main() -> None:
+    if sys.argv[1:2] == ["--old-score"]:  # the command as it was, run as a subprocess by cli_figure
+        return old_score(sys.argv[2], sys.argv[4])
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rooms", type=int, default=10_000)
     ap.add_argument("--batch-size", type=int, default=2048)
     ap.add_argument("--single", type=int, default=300, help="layouts scored one at a time")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--cli-repeats", type=int, default=3, help="runs of each `evalkit score` command (0: skip)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -90,6 +207,8 @@ def main() -> None:
     print(f"ratio batched / one at a time: {rate_b / rate_s:.1f}x (end to end {rate_e / rate_s:.1f}x)")
     verdict = "meets" if rate_b >= 10_000 else "MISSES"
     print(f"target >= 10,000 layouts/s batched: {verdict} ({rate_b:,.0f})")
+    if args.cli_repeats:
+        cli_figure(layouts, args.cli_repeats)
 
 
 if __name__ == "__main__":

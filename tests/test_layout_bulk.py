@@ -1,0 +1,257 @@
+"""The bulk reader against the per-record reader: the same layouts and batches from valid files,
+the same error line from bad ones (the hostile corpus, the validation cases of test_layout, and
+randomly corrupted records); and scores.csv byte for byte as pandas writes it."""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from conftest import L_SHAPE, room
+from test_hostile import HOSTILE, LAYOUTS, LAYOUTS_OK
+from test_layout import BASE, _bad
+
+from benchmarks.ergonomics import table_by_records
+from evalkit import layout_bulk, scoring
+from evalkit.datasets import synthetic
+from evalkit.errors import InputError
+from evalkit.layout import FloorPlan, Layout, Object, read_layouts, to_batch, write_layouts
+from evalkit.layout_bulk import LayoutColumns, read_columns, read_layouts_bulk, read_layouts_per_record
+
+
+def _outcome(read, path):
+    """What a reader makes of a file: its layouts with their meta, or its one-line error."""
+    try:
+        lays = read(path)
+    except InputError as exc:
+        return ("error", str(exc))
+    return ("layouts", lays, [lay.meta for lay in lays])
+
+
+def _same(path, *, bulk_taken: bool | None = None):
+    slow = _outcome(read_layouts_per_record, path)
+    assert _outcome(read_layouts_bulk, path) == slow
+    cols = _outcome(lambda p: read_columns(p).layouts(), path)
+    assert cols == slow
+    if bulk_taken is not None:  # whether the bulk path itself (not its fallback) accepted the file
+        try:
+            layout_bulk._read_bulk(str(path))
+            taken = True
+        except layout_bulk._Doubt:
+            taken = False
+        assert taken == bulk_taken
+    return slow
+
+
+def _assert_batches_equal(a, b):
+    for f in ("category", "boxes", "height", "mask", "vertices", "vertex_mask"):
+        x, y = getattr(a, f), getattr(b, f)
+        assert x.dtype == y.dtype and x.shape == y.shape, f
+        assert torch.equal(x.nan_to_num(-7.0) if x.is_floating_point() else x,
+                           y.nan_to_num(-7.0) if y.is_floating_point() else y), f  # fmt: skip
+        if x.is_floating_point():
+            assert torch.equal(x.isnan(), y.isnan()), f
+    assert a.ids == b.ids and a.room_types == b.room_types and list(a.metas) == list(b.metas)
+
+
+# ---------------------------------------------------------------------------------------------- valid files
+
+
+@pytest.fixture(scope="module")
+def synthetic_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bulk") / "rooms.jsonl"
+    lays = synthetic.generate("bedroom", 150, split="val", seed=3) + \
+        synthetic.generate("livingroom", 50, split="train", seed=1)  # fmt: skip
+    write_layouts(path, lays)
+    return path
+
+
+def test_synthetic_rooms_read_identically(synthetic_file):
+    kind, lays, metas = _same(synthetic_file, bulk_taken=True)
+    assert kind == "layouts" and len(lays) == 200 and all(metas)
+    cols = read_columns(synthetic_file)
+    for start, size in ((0, 64), (64, 64), (128, 100), (0, 200)):
+        for dtype in (torch.float32, torch.float64):
+            chunk = lays[start : start + size]
+            _assert_batches_equal(cols.batch(start, start + size, dtype=dtype), to_batch(chunk, dtype=dtype))
+    _assert_batches_equal(cols.batch(5, 9, max_objects=40), to_batch(lays[5:9], max_objects=40))
+    _assert_batches_equal(LayoutColumns.from_layouts(lays).batch(0, 200), to_batch(lays))
+
+
+def test_edge_cases_read_identically(tmp_path):
+    cw = FloorPlan(((0, 0), (0, 5), (5, 5), (5, 0)))
+    turn = [2 * math.pi * k / 40 for k in range(40)]
+    big = FloorPlan(tuple((10 * math.cos(t), 10 * math.sin(t)) for t in turn))  # over 32 vertices: checked one by one
+    lays = [
+        room(Object("door", 3, 0, 0.9, 0.1, math.pi), Object("window", 0, 2, 1.2, 0.1, -math.pi / 2, h=1.1),
+             Object("bed", 1, 1, 1.6, 2.0, 0.5, h=0.45), Object("wardrobe_cabinet", 0.3, 3, 1.0, 0.6, 0.0),
+             plan=L_SHAPE, id="openings-and-furniture"),
+        Layout("clockwise", "bedroom", cw, (Object("desk", 1, 1, 1, 0.5, -12.5), Object("chair", 1, 0.5, 0.5, 0.5)),
+               {"source": "ground-truth", "gave_up": True, "fixed": [0, 1], "nested": {"a": [1, 2.5, None, "x"]}}),
+        Layout("ünïcödé — 寝室 🛏", "спальня", big, (), {"name": "Zoë's \"room\"\\n", "big": 10**30}),
+        Layout("limits", "bedroom", FloorPlan.rectangle(1999.9, 1999.9),
+               (Object("sofa", 1000, -1000, 100, 1e-300, 4 * math.pi, h=100), Object("ottoman", -0.0, 0.0, 0.5, 0.5))),
+    ]  # fmt: skip
+    path = write_layouts(tmp_path / "edges.jsonl", lays)
+    kind, got, metas = _same(path, bulk_taken=True)
+    assert got == lays and metas == [lay.meta for lay in lays]
+    _assert_batches_equal(read_columns(path).batch(), to_batch(got))
+    # hand-written forms of the same numbers: integers, no h, h null, keys in another order, extra keys
+    rec = {"objects": [{"theta": 0, "d": 2, "w": 1, "y": 1, "x": 1, "category": "bed", "h": None, "extra": [1]}],
+           "id": "handwritten", "room_type": "bedroom", "schema": "evalkit.layout/1", "unknown": {"k": 1},
+           "floor_plan": {"vertices": [[0, 0], [4, 0], [4, 4], [0, 4]], "note": "x"}}  # fmt: skip
+    path = tmp_path / "hand.jsonl"
+    second = json.dumps(rec | {"id": "2"}).encode()
+    path.write_bytes(b"\xef\xbb\xbf" + json.dumps(rec).encode() + b"\r\n\n   \n" + second)
+    kind, got, metas = _same(path, bulk_taken=True)
+    assert [lay.objects[0] for lay in got] == [Object("bed", 1.0, 1.0, 1.0, 2.0, 0.0)] * 2 and metas == [{}, {}]
+
+
+def test_read_layouts_is_the_bulk_path(synthetic_file, monkeypatch):
+    calls = []
+    monkeypatch.setattr(layout_bulk, "iter_layouts", lambda p: calls.append(p) or iter(()))
+    assert len(read_layouts(synthetic_file)) == 200 and calls == []
+
+
+# ---------------------------------------------------------------------------------------------- bad files
+
+
+@pytest.mark.parametrize("name", sorted([*LAYOUTS, *LAYOUTS_OK]))
+def test_hostile_corpus_gives_the_same_outcome(name):
+    kind, *rest = _same(HOSTILE / "layouts" / name)
+    assert kind == ("layouts" if name in LAYOUTS_OK else "error")
+
+
+def test_missing_folder_and_overlong_line_give_the_same_error(tmp_path):
+    _same(tmp_path / "nope.jsonl")
+    _same(tmp_path)
+    long = tmp_path / "long.jsonl"
+    long.write_bytes(json.dumps(BASE).encode() + b"\n" + b" " * (16 * 2**20) + b"\n")
+    assert _same(long)[1].endswith("long.jsonl:2: line longer than 16 MiB")
+
+
+MUTATIONS = [
+    lambda r: r["objects"][0].update(category="sofa_bed"),
+    lambda r: r["objects"][0].update(category="room"),
+    lambda r: r["objects"][0].update(w=-0.5),
+    lambda r: r["objects"][0].update(x="1"),
+    lambda r: r["objects"][0].pop("theta"),
+    lambda r: r.update(schema="evalkit.layout/2"),
+    lambda r: r.update(floor_plan={"vertices": [[0, 0], [1, 0]]}),
+    lambda r: r.update(floor_plan={"vertices": [[0, 0], [2, 2], [2, 0], [0, 2]]}),
+    lambda r: r.update(floor_plan={"vertices": [[0, 0], [1, 0], [2, 0]]}),
+    lambda r: r.update(floor_plan={"vertices": [[0, 0], [1, 0], [1, 0], [0, 1]]}),
+    lambda r: r.update(floor_plan={"vertices": [[0, 0], [1e-5, 0], [0, 1e-5]]}),
+    lambda r: r.update(id=""),
+    lambda r: r.update(meta=None),
+    lambda r: r.update(meta=[1]),
+]
+
+
+@pytest.mark.parametrize("k", range(len(MUTATIONS)))
+def test_validation_cases_give_the_same_error(tmp_path, k):
+    kind, message = _same(_bad(tmp_path / "bad.jsonl", MUTATIONS[k]))
+    assert kind == "error" and ":2: " in message
+
+
+def test_two_records_on_a_line_or_one_over_two_lines_are_refused(tmp_path):
+    good = json.dumps(BASE)
+    for text in (good + " " + json.dumps(BASE | {"id": "y"}), good[:60] + "\n" + good[60:],
+                 good.replace('"objects": [', '"objects": [\n'), good + "\n" + good):  # fmt: skip
+        path = tmp_path / "odd.jsonl"
+        path.write_text(text + "\n")
+        assert _same(path)[0] == "error"
+
+
+JUNK = [None, True, False, 0, -1, 1e308, -1e308, 10**400, 1e-320, "", "x", "bed", [], [1, 2], [[0, 0]], {},
+        {"x": 1}, 4 * math.pi, 4 * math.pi + 1e-15, 1000, 1000.0000000001, 100, 100.00000000001, -0.0, 2**63]
+
+
+def _corrupt(rng: random.Random, rec: dict) -> str:
+    """One random damage: a value replaced, a key dropped or added, or the text itself cut, spliced or garbled."""
+    rec = json.loads(json.dumps(rec))
+    spots = [(rec, k) for k in list(rec)]
+    spots += [(rec["floor_plan"], "vertices")]
+    spots += [(rec["floor_plan"]["vertices"], i) for i in range(len(rec["floor_plan"]["vertices"]))]
+    spots += [(rec["floor_plan"]["vertices"][i], j) for i in range(len(rec["floor_plan"]["vertices"])) for j in (0, 1)]
+    for o in rec["objects"]:
+        spots += [(o, k) for k in list(o)]
+    spots += [(rec["objects"], i) for i in range(len(rec["objects"]))]
+    how = rng.random()
+    where, key = rng.choice(spots)
+    if how < 0.5:
+        where[key] = rng.choice(JUNK) if rng.random() < 0.6 else (where[key] * rng.choice([-1, 10, 1e3, 1e-3])
+                                                                  if isinstance(where[key], float) else None)
+    elif how < 0.65 and isinstance(where, dict):
+        del where[key]
+    elif how < 0.75 and isinstance(where, dict):
+        where[rng.choice(["h", "meta", "extra", "id", "category"])] = rng.choice(JUNK)
+    text = json.dumps(rec, allow_nan=True)
+    if how >= 0.75:
+        i = rng.randrange(len(text))
+        text = rng.choice([text[:i], text[:i] + text[i + 1 :], text[:i] + rng.choice('{}[],:"\\\n0-eE.a ') + text[i:],
+                           text[:i] + "\ufeff" + text[i:], text[:i] + "NaN" + text[i:], text + text[i:]])  # fmt: skip
+    return text
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_randomly_corrupted_records_give_the_same_outcome(tmp_path, synthetic_file, seed):
+    rng = random.Random(seed)
+    pool = [json.loads(line) for line in synthetic_file.read_text().splitlines()[:40]]
+    pool.append(json.loads(json.dumps(BASE)))
+    errors = 0
+    for case in range(40):
+        recs = [rng.choice(pool) | {"id": f"r{i}"} for i in range(rng.randint(1, 4))]
+        lines = [json.dumps(r) for r in recs]
+        k = rng.randrange(len(lines))
+        lines[k] = _corrupt(rng, recs[k])
+        path = tmp_path / f"c{case}.jsonl"
+        path.write_bytes(rng.choice(["\n", "\r\n"]).join(lines).encode("utf-8", "surrogatepass") + b"\n")
+        errors += _same(path)[0] == "error"
+    assert errors >= 10  # the corruptions do reach the checks
+
+
+# ---------------------------------------------------------------------------------------------- scores.csv
+
+
+def _pandas_bytes(df: pd.DataFrame, tmp_path: Path) -> bytes:
+    path = tmp_path / "pandas.csv"
+    with open(path, "w", encoding="utf-8", newline="") as fh:
+        df.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
+    return path.read_bytes()
+
+
+def test_scores_of_real_layouts_are_the_rows_and_bytes_of_before(tmp_path, synthetic_file):
+    lays = read_layouts(synthetic_file)
+    before = table_by_records(lays, batch_size=64)
+    table = scoring.score_table(lays, batch_size=64)
+    pd.testing.assert_frame_equal(table, before)
+    pd.testing.assert_frame_equal(scoring.score_columns(read_columns(synthetic_file), batch_size=50), before)
+    scoring.write_scores(table, tmp_path / "scores.csv")
+    assert (tmp_path / "scores.csv").read_bytes() == _pandas_bytes(before, tmp_path)
+
+
+def test_scores_csv_bytes_equal_pandas_on_thousands_of_rows(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 4000
+    values = rng.normal(size=(n, 8)) * 10.0 ** rng.integers(-12, 12, size=(n, 8))
+    values[rng.random((n, 8)) < 0.1] = np.nan
+    values[:8, 0] = [np.inf, -np.inf, -0.0, 0.0, 5e-324, 1e308, 123456.5, 0.1 + 0.2]
+    ids = [f"room-{i}" for i in range(n)]
+    ids[:5] = ['a,b', 'quote"d', "new\nline", "", "ünï 寝室"]
+    df = pd.DataFrame({"id": ids, "source": ["ground-truth"] * n, "variation": rng.integers(0, 20, n),
+                       **{c: values[:, k] for k, c in enumerate(scoring.COLUMNS[1:9])},
+                       "min_inside": rng.random(n), "gave_up": rng.integers(0, 2, n)})  # fmt: skip
+    df["collisions"] = rng.integers(0, 5, n)
+    scoring.write_scores(df, tmp_path / "scores.csv")
+    assert (tmp_path / "scores.csv").read_bytes() == _pandas_bytes(df, tmp_path)
+    for odd in (df.assign(gave_up=df["gave_up"].astype(bool)), df.assign(variation=pd.array([None] * n, "Int64")),
+                df.assign(id=[None, *ids[1:]]), df.iloc[:0], df[["id"]]):  # fmt: skip
+        scoring.write_scores(odd, tmp_path / "odd.csv")
+        assert (tmp_path / "odd.csv").read_bytes() == _pandas_bytes(odd, tmp_path)
