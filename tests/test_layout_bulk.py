@@ -169,6 +169,20 @@ def test_two_records_on_a_line_or_one_over_two_lines_are_refused(tmp_path):
         assert _same(path)[0] == "error"
 
 
+@pytest.mark.parametrize("old,new", [
+    ('"x": 1,', '"x": 5, "x": 1,'), ('"x": 1,', '"x": 1, "x": 1e9,'), ('"id": "x"', '"id": "", "id": "x"'),
+    ('"id": "x"', '"id": "\\udc00"'), ('"id": "x"', '"id": "a\x01b"'), ('"x": 1,', '"x": 01,'), ('"x": 1,', '"x": +1,'),
+    ('"x": 1,', '"x": 1.,'), ('"theta": 0}', '"theta": 0,}'), ('"x": 1,', '"x": 1E+2,'), ('"x": 1,', '"x": -0,'),
+    ('"bedroom"', '"\\u00e9\\ud83d\\ude00"'), ('{"schema"', '\ufeff{"schema"'), ('{"schema"', '\u00a0{"schema"'),
+])  # fmt: skip
+def test_json_oddities_give_the_same_outcome(tmp_path, old, new):
+    text = json.dumps(BASE)
+    assert old in text
+    path = tmp_path / "odd.jsonl"
+    path.write_bytes(b"\n" + text.replace(old, new, 1).encode("utf-8") + b"\n\x0c\n")
+    _same(path)
+
+
 JUNK = [None, True, False, 0, -1, 1e308, -1e308, 10**400, 1e-320, "", "x", "bed", [], [1, 2], [[0, 0]], {},
         {"x": 1}, 4 * math.pi, 4 * math.pi + 1e-15, 1000, 1000.0000000001, 100, 100.00000000001, -0.0, 2**63]
 
