@@ -163,6 +163,7 @@ class Key:
     choices: tuple | None = None
     unit: str = ""
     required: bool = False
+    help: str = ""  # one line for a reader of the declaration
 
 
 @dataclass(frozen=True)

@@ -6,4 +6,4 @@ ground truth, scene classification accuracy, category KL, and geometric plausibi
 the ``[metrics]`` config keys are declared in :mod:`evalkit.metrics.options`.
 """
 
-METRICS = ("fid", "kid", "sca", "ckl", "navigability", "opening_clearance", "out_of_bounds")
+METRICS = ("fid", "fid_inf", "kid", "sca", "ckl", "navigability", "opening_clearance", "out_of_bounds")

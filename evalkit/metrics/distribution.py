@@ -9,7 +9,13 @@
 - KID (Bińkowski et al. 2018): the unbiased MMD² with the kernel ``(x·y / d + 1)³``, averaged
   over random subsets, with its standard deviation over them.
 
-FID is biased upward at small n; KID is not. Every value goes out with its n.
+- FID∞ (Chong & Forsyth 2020, "Effectively Unbiased FID and Inception Score and where to find
+  them"): FID is biased upward by about ``k / n``; FID at several subset sizes, fitted by a line in
+  ``1/n`` and read at ``1/n = 0``, removes that leading term (:func:`fid_infinity`). Both sides
+  are subsampled here by the same fraction (the ground truth is small too), and the abscissa is
+  ``1/n1 + 1/n2``. Its interval comes from half-samples (:func:`fid_infinity_interval`).
+
+FID is biased upward at small n; KID and FID∞ are not (to first order). Every value goes out with its n.
 """
 
 from __future__ import annotations
@@ -68,22 +74,25 @@ def fid_interval(x: np.ndarray, y: np.ndarray, x_groups: Sequence, y_groups: Seq
     """``(fid, low, high)``: FID and a bootstrap interval over groups (floor plans), centred on it.
 
     Each replicate draws floor plans with replacement and takes every image of the drawn floor
-    plans on both sides (a paired draw: both sides see the same floor plans). Repeated images push
+    plans on both sides (a paired draw: both sides see the same floor plans; where the sides share
+    no floor plans, each side's own are drawn). Repeated images push
     bootstrap FIDs up, so their own centre is not used: the interval is the spread of their central
     ``level`` share about their mean, laid around the value, ``[fid - (m - q_lo), fid + (q_hi - m)]``,
     clipped at 0. It says how much FID moves with the floor plans drawn, not how biased it is.
     """
     value = fid(x, y)
     gx, ix = _groups(x_groups)
-    _, iy = _groups(y_groups)
+    gy, iy = _groups(y_groups)
     shared = [g for g in gx if g in iy]
-    if len(shared) < 2:
-        return value, float("nan"), float("nan")
     reps = []
     for _ in range(replicates):
-        pick = rng.integers(len(shared), size=len(shared))
-        sx = np.concatenate([ix[shared[p]] for p in pick])
-        sy = np.concatenate([iy[shared[p]] for p in pick])
+        if len(shared) >= 2:
+            pick = rng.integers(len(shared), size=len(shared))
+            sx = np.concatenate([ix[shared[p]] for p in pick])
+            sy = np.concatenate([iy[shared[p]] for p in pick])
+        else:  # no floor plans in common (the ground truth against another split): each side alone
+            sx = np.concatenate([ix[gx[p]] for p in rng.integers(len(gx), size=len(gx))])
+            sy = np.concatenate([iy[gy[p]] for p in rng.integers(len(gy), size=len(gy))])
         if len(set(sx.tolist())) < 2 or len(set(sy.tolist())) < 2:
             continue
         reps.append(fid(x[sx], y[sy]))
@@ -92,6 +101,59 @@ def fid_interval(x: np.ndarray, y: np.ndarray, x_groups: Sequence, y_groups: Seq
     q_lo, q_hi = np.quantile(reps, [(1 - level) / 2, (1 + level) / 2])
     m = float(np.mean(reps))
     return value, float(max(value - (m - q_lo), 0.0)), float(value + (q_hi - m))
+
+
+def fid_infinity(x: np.ndarray, y: np.ndarray, *, rng: np.random.Generator, points: int = 10,
+                 smallest: float = 0.3) -> float:  # fmt: skip
+    """FID extrapolated to infinitely many images on both sides.
+
+    ``points`` subsets take the fractions of each set spaced evenly in ``1/fraction`` from 1 down to
+    ``smallest`` (at least two images a side), drawn without replacement; the FIDs are fitted by
+    least squares as ``a + b (1/n1 + 1/n2)`` and ``a`` is returned. It is not clipped at 0: an
+    estimate of a distance of 0 is as often below 0 as above."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if min(len(x), len(y)) < 4:
+        raise ValueError(f"FID-infinity needs at least four images a side, got {len(x)} and {len(y)}")
+    low = max(smallest, 2 / min(len(x), len(y)))
+    t, v = [], []
+    for f in 1 / np.linspace(1, 1 / low, points):
+        m1, m2 = max(2, round(f * len(x))), max(2, round(f * len(y)))
+        a = x[rng.choice(len(x), m1, replace=False)]
+        b = y[rng.choice(len(y), m2, replace=False)]
+        t.append(1 / m1 + 1 / m2)
+        v.append(fid(a, b))
+    slope, intercept = np.polyfit(t, v, 1)
+    return float(intercept)
+
+
+def fid_infinity_interval(x: np.ndarray, y: np.ndarray, x_groups: Sequence, y_groups: Sequence, *,
+                          replicates: int, rng: np.random.Generator, points: int = 10,
+                          level: float = 0.8) -> tuple[float, float, float]:  # fmt: skip
+    """``(fid_inf, low, high)``: FID∞ and a normal interval from half-samples over floor plans.
+
+    Each replicate keeps a random half of the floor plans of both sides together (the same half on
+    both sides where they share floor plans; about half of each where they do not), without
+    replacement, and computes FID∞ on it. A half drawn without replacement from ``n`` has the
+    variance of the full estimate (the finite-population factor ``1/(n/2) - 1/n = 1/n``: the
+    delete-half jackknife), so the spread of the replicates is the
+    estimate's standard error; the interval is ``value ± z · sd``."""
+    from scipy import stats
+
+    value = fid_infinity(x, y, rng=rng, points=points)
+    names = sorted(set(x_groups) | set(y_groups), key=str)
+    gx, gy = np.asarray(x_groups, dtype=object), np.asarray(y_groups, dtype=object)
+    reps = []
+    for _ in range(replicates):
+        half = set(np.asarray(names, dtype=object)[rng.permutation(len(names))[: len(names) // 2]].tolist())
+        sx = np.flatnonzero([g in half for g in gx])
+        sy = np.flatnonzero([g in half for g in gy])
+        if min(len(sx), len(sy)) >= 4:
+            reps.append(fid_infinity(x[sx], y[sy], rng=rng, points=points))
+    if len(reps) < 2:
+        return value, float("nan"), float("nan")
+    half_width = float(stats.norm.ppf((1 + level) / 2) * np.std(reps, ddof=1))
+    return value, value - half_width, value + half_width
 
 
 def mmd2_unbiased(x: np.ndarray, y: np.ndarray) -> float:

@@ -2,7 +2,13 @@
 ground truth's? A small CNN trained from scratch (no pretrained weights are reachable) per source,
 on folds split by floor plan (a floor plan's images are all on the training side or all on the
 test side), reporting the mean test accuracy over the folds with an 80 % t interval. 50 % means
-the two cannot be told apart. Seeded, and deterministic on the CPU.
+the two cannot be told apart. Seeded, and deterministic on the CPU; on the GPU where present.
+
+Each fold's accuracy is balanced (the mean of the accuracy on generated and on real images), so a
+fold with more of one class than the other still reads 50 % at chance. Inputs are standardised
+per channel by the training side's mean and spread: top-down images are mostly floor and white,
+and unstandardised the network stays at its constant start (it predicted one class for every
+image, 50 % on every source, in the first version).
 """
 
 from __future__ import annotations
@@ -16,24 +22,29 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-VERSION = 1  # of the classifier and its training: saved results from another version are redone
+VERSION = 2  # of the classifier and its training: saved results from another version are redone
+
+
+def device() -> torch.device:
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
 class SceneClassifier(nn.Module):
-    """Three conv blocks (no batch norm: the same function in training and test) and a linear
-    read-out: (B, 3, S, S) in [0, 1] -> (B,) logits (1 = generated)."""
+    """Three conv blocks with batch norm, a global max pool (a flaw anywhere in the room, an object
+    through a wall, counts wherever it is) and a linear read-out: standardised (B, 3, S, S) ->
+    (B,) logits (1 = generated)."""
 
     def __init__(self, width: int = 16):
         super().__init__()
         layers, c = [], 3
         for k in (width, 2 * width, 4 * width):
-            layers += [nn.Conv2d(c, k, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2)]
+            layers += [nn.Conv2d(c, k, 3, padding=1), nn.BatchNorm2d(k), nn.ReLU(), nn.MaxPool2d(2)]
             c = k
         self.features = nn.Sequential(*layers)
         self.head = nn.Linear(c, 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.features(x).mean((2, 3))  # (B, C)
+        h = self.features(x).amax((2, 3))  # (B, C)
         return self.head(h).squeeze(-1)
 
 
@@ -60,15 +71,17 @@ def fold_of(groups: Sequence[str], folds: int, seed: int) -> dict[str, int]:
 
 
 def _train(x: torch.Tensor, y: torch.Tensor, *, epochs: int, seed: int, batch: int = 16) -> SceneClassifier:
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)  # on the CPU: the same order on every device
     torch.manual_seed(seed)
-    model = SceneClassifier()
+    model = SceneClassifier().to(x.device)
     opt = torch.optim.Adam(model.parameters(), lr=2e-3)
     model.train()
     for _ in range(epochs):
-        perm = torch.randperm(len(x), generator=gen)
+        perm = torch.randperm(len(x), generator=gen).to(x.device)
         for i in range(0, len(x), batch):
             idx = perm[i : i + batch]
+            if len(idx) < 2:  # batch norm needs two images: a lone last one sits this epoch out
+                continue
             loss = F.binary_cross_entropy_with_logits(model(x[idx]), y[idx])
             opt.zero_grad()
             loss.backward()
@@ -78,8 +91,10 @@ def _train(x: torch.Tensor, y: torch.Tensor, *, epochs: int, seed: int, batch: i
 
 def scene_classification_accuracy(generated: np.ndarray, generated_groups: Sequence[str], real: np.ndarray,
                                   real_groups: Sequence[str], *, folds: int = 5, epochs: int = 8,
-                                  image_size: int = 64, seed: int = 0) -> SCAResult:  # fmt: skip
-    """SCA of ``generated`` against ``real`` images ``(n, H, W, 3) uint8``, grouped by floor plan."""
+                                  image_size: int = 64, seed: int = 0,
+                                  dev: torch.device | None = None) -> SCAResult:  # fmt: skip
+    """SCA of ``generated`` against ``real`` images ``(n, H, W, 3) uint8``, grouped by floor plan
+    (the two sides may share floor plans or not; a floor plan is on one side of every fold)."""
     from scipy import stats
 
     groups = np.array(list(generated_groups) + list(real_groups))
@@ -87,10 +102,11 @@ def scene_classification_accuracy(generated: np.ndarray, generated_groups: Seque
     f = np.array([fold[g] for g in groups])
     x = to_input(np.concatenate([generated, real]), image_size)
     y = torch.cat([torch.ones(len(generated)), torch.zeros(len(real))])
+    dev = dev or device()
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one thread: the same sums in the same order on every machine, and no spin-waits
     try:
-        accs = _folds(x, y, f, folds, epochs, seed)
+        accs = _folds(x.to(dev), y.to(dev), f, folds, epochs, seed)
     finally:
         torch.set_num_threads(threads)
     mean = float(np.mean(accs)) if accs else math.nan
@@ -104,11 +120,16 @@ def scene_classification_accuracy(generated: np.ndarray, generated_groups: Seque
 def _folds(x: torch.Tensor, y: torch.Tensor, f: np.ndarray, folds: int, epochs: int, seed: int) -> list[float]:
     accs = []
     for k in range(folds):
-        test = torch.from_numpy(f == k)
-        if not test.any() or test.all():
+        test = torch.from_numpy(f == k).to(x.device)
+        train = ~test
+        # both classes on both sides, or the fold says nothing
+        if any(not (side & (y == c)).any() for side in (test, train) for c in (0, 1)):
             continue
-        model = _train(x[~test], y[~test], epochs=epochs, seed=seed * 1000 + k)
+        mean = x[train].mean((0, 2, 3), keepdim=True)
+        std = x[train].std((0, 2, 3), keepdim=True).clamp_min(1e-3)
+        model = _train((x[train] - mean) / std, y[train], epochs=epochs, seed=seed * 1000 + k)
         with torch.no_grad():
-            pred = (model(x[test]) > 0).float()
-        accs.append(float((pred == y[test]).float().mean()))
+            pred = (model((x[test] - mean) / std) > 0).float()
+        yt = y[test]
+        accs.append(0.5 * float((pred[yt == 1] == 1).float().mean() + (pred[yt == 0] == 0).float().mean()))
     return accs

@@ -11,12 +11,19 @@ Intervals (``ci_low``, ``ci_high``):
 
 - navigability, access_reachable, opening_clearance, out_of_bounds: the mean over layouts with
   its 80 % normal interval; n layouts with a value (NaN ones, e.g. no door, left out);
-- fid: an 80 % bootstrap interval over floor plans centred on the value; ckl: the percentile bootstrap 80 %
-  interval over floor plans; kid: mean ± one standard deviation over subsets;
-- sca: mean test accuracy over the folds with its 80 % t interval;
-- the ground truth's own fid, kid and ckl rows compare one half of its floor plans with the other
-  half (20 random halvings: their mean and 10th–90th percentiles), the values two samples of the
-  same distribution reach at that n; the ground truth has no sca row (it is the other class).
+- fid: an 80 % bootstrap interval over floor plans centred on the value; fid_inf (FID∞, FID with
+  its 1/n bias extrapolated away): value ± z·sd over half-samples of the floor plans; ckl: the
+  percentile bootstrap 80 % interval over floor plans; kid: mean ± one standard deviation over subsets;
+- sca: mean balanced test accuracy over the folds with its 80 % t interval;
+- the ground truth's own fid, fid_inf and kid rows compare it with **the ground truth resampled**:
+  as many layouts of the data set's training split (another sample of the same distribution,
+  seeded), the values two samples of real rooms reach at that n (0 within its interval for
+  fid_inf and kid; plain FID stays well above 0 at small n). Without a training split they compare
+  one half of the ground truth's floor plans with the other (20 random halvings: their mean and
+  10th–90th percentiles), as its ckl row always does; the ground truth has no sca row.
+- sca's real class is the ground truth and, as ATISS's protocol has it, the data set's training
+  split (the classifier needs many distinct real rooms to learn from: with a run's few floor plans
+  alone it learns nothing), up to as many real images as generated ones.
 
 The ground truth repeats its one layout per variation; it counts once per floor plan here.
 """
@@ -44,6 +51,7 @@ from evalkit.run import GROUND_TRUTH, RunFolder, safe_name
 
 Z80 = distribution.Z80
 HALVINGS = 20
+RESAMPLED = f"{GROUND_TRUTH}-resampled"  # images of training-split layouts, under metrics/topdown/
 COLUMNS = ("source", "metric", "value", "ci_low", "ci_high", "n")
 
 
@@ -113,6 +121,31 @@ def unique_ground_truth(layouts: Sequence[Layout]) -> list[Layout]:
     for lay in layouts:
         seen.setdefault(_floor_plan(lay), lay)
     return list(seen.values())
+
+
+def training_layouts(run: RunFolder, n: int, seed: int) -> list[Layout] | None:
+    """``n`` layouts (a seeded subset, fewer when it has fewer) of the run's data set's training
+    split: more real rooms, from the same distribution as the ground truth; None when the run's
+    data set (as its manifest records it) has none, or the run evaluates the training split."""
+    if n <= 0:
+        return []
+    from evalkit import datasets
+
+    data = None
+    if run.manifest_path.exists():  # the checked [data] section the generate stage ran with
+        data = json.loads(run.manifest_path.read_text(encoding="utf-8")).get("data")
+    if not isinstance(data, dict) or data.get("split", "val") == "train":
+        return None
+    data = {k: v for k, v in data.items() if k not in ("hash", "floor_plans")}
+    try:
+        train = datasets.load(data, "train")
+    except (EvalkitError, OSError, KeyError, ValueError) as exc:
+        print(f"evalkit: note: no training split to draw more real rooms from ({exc})", file=sys.stderr)
+        return None
+    if not train:
+        return None
+    order = np.random.default_rng(seed).permutation(len(train))[:n]
+    return [train[i] for i in sorted(order)]
 
 
 # ---------------------------------------------------------------------------------------------- summaries
@@ -302,31 +335,33 @@ def _fid_kid(run, layouts, images: Images, opts: MetricsOptions, inception, want
         groups[s] = [_floor_plan(x) for x in sub]
         if progress:
             print(f"  {s}: {len(sub)} images", flush=True)
+    gt, gt_groups = feats[GROUND_TRUTH], groups[GROUND_TRUTH]
+    resampled = training_layouts(run, len(gt), opts.seed)
+    if resampled:
+        index, hashes = images.draw(RESAMPLED, resampled)
+        feats[RESAMPLED] = inception_features(net, cache, index, hashes, progress)
+        groups[RESAMPLED] = [_floor_plan(x) for x in resampled]
+        if progress:
+            print(f"  {GROUND_TRUTH} resampled (training split): {len(resampled)} images", flush=True)
     rng = np.random.default_rng(opts.seed)
-    gt = feats[GROUND_TRUTH]
     rows = []
     for s in layouts:
-        x = feats[s]
+        x, xg = feats[s], groups[s]
         if s == GROUND_TRUTH:
-            fids, kids = [], []
-            for _ in range(HALVINGS):
-                a, b = _halves(groups[s], rng)
-                if len(a) >= 2 and len(b) >= 2:
-                    fids.append(distribution.fid(x[a], x[b]))
-                if len(a) >= 4 and len(b) >= 4:
-                    kids.append(distribution.mmd2_unbiased(x[a], x[b]))
-            if "fid" in want:
-                rows.append(_row(s, "fid", *_percentile_row(fids), len(x)))
-            if "kid" in want:
-                rows.append(_row(s, "kid", *_percentile_row(kids), len(x)))
-            continue
+            if RESAMPLED not in feats:
+                rows.extend(_halved_rows(x, xg, want, rng))
+                continue
+            x, xg = feats[RESAMPLED], groups[RESAMPLED]
         # too few images for a value (a tiny run): the row says so with NaN and its n, never a traceback
         small = min(len(x), len(gt))
         if "fid" in want:
-            value, lo, hi = distribution.fid_interval(x, gt, groups[s], groups[GROUND_TRUTH],
-                                                      replicates=opts.bootstrap, rng=rng) \
+            value, lo, hi = distribution.fid_interval(x, gt, xg, gt_groups, replicates=opts.bootstrap, rng=rng) \
                 if small >= 2 else (math.nan,) * 3  # fmt: skip
             rows.append(_row(s, "fid", value, lo, hi, len(x)))
+        if "fid_inf" in want:
+            value, lo, hi = distribution.fid_infinity_interval(x, gt, xg, gt_groups, replicates=HALVINGS, rng=rng) \
+                if small >= 4 else (math.nan,) * 3  # fmt: skip
+            rows.append(_row(s, "fid_inf", value, lo, hi, len(x)))
         if "kid" in want:
             mean, sd = distribution.kid(x, gt, subsets=opts.kid_subsets, subset_size=opts.kid_subset_size,
                                         rng=rng)[:2] if small >= 4 else (math.nan, math.nan)  # fmt: skip
@@ -334,25 +369,49 @@ def _fid_kid(run, layouts, images: Images, opts: MetricsOptions, inception, want
     return rows
 
 
+def _halved_rows(x: np.ndarray, groups: list[str], want, rng: np.random.Generator) -> list[dict]:
+    """The ground truth's fid, fid_inf and kid rows from halves of its floor plans."""
+    vals: dict[str, list[float]] = {"fid": [], "fid_inf": [], "kid": []}
+    for _ in range(HALVINGS):
+        a, b = _halves(groups, rng)
+        if min(len(a), len(b)) >= 2:
+            vals["fid"].append(distribution.fid(x[a], x[b]))
+        if min(len(a), len(b)) >= 4:
+            vals["fid_inf"].append(distribution.fid_infinity(x[a], x[b], rng=rng))
+        if min(len(a), len(b)) >= 4:
+            vals["kid"].append(distribution.mmd2_unbiased(x[a], x[b]))
+    return [_row(GROUND_TRUTH, m, *_percentile_row(v), len(x)) for m, v in vals.items() if m in want]
+
+
 def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[dict]:
     from evalkit.metrics import sca
 
     gt_by_fp = {_floor_plan(x): x for x in layouts[GROUND_TRUTH]}
+    subs = {s: [x for x in spread_subset(lays, opts.sca_layouts, opts.seed) if _floor_plan(x) in gt_by_fp]
+            for s, lays in layouts.items() if s != GROUND_TRUTH}  # fmt: skip
+    most = max((len(v) for v in subs.values()), default=0)
+    extra = training_layouts(run, most - len(gt_by_fp), opts.seed)
     rows = []
-    for s, lays in layouts.items():
-        if s == GROUND_TRUTH:
-            continue
-        sub = [x for x in spread_subset(lays, opts.sca_layouts, opts.seed) if _floor_plan(x) in gt_by_fp]
+    for s, sub in subs.items():
         if len({_floor_plan(x) for x in sub}) < opts.sca_folds:  # fewer floor plans than folds: no split
             rows.append(_row(s, "sca", math.nan, math.nan, math.nan, len(sub)))
             continue
         index, hashes = images.draw(s, sub)
-        real = [gt_by_fp[_floor_plan(x)] for x in sub]  # the ground truth of each set, as often
-        gt_index, gt_hashes = images.draw(GROUND_TRUTH, list({x.id: x for x in real}.values()))
-        where = {x.id: i for i, x in enumerate({x.id: x for x in real}.values())}
+        if extra is None:  # no other real rooms: the ground truth of each set, as often
+            real = [gt_by_fp[_floor_plan(x)] for x in sub]
+        else:  # the ground truth of these floor plans once, and training rooms up to as many
+            real = list({_floor_plan(x): gt_by_fp[_floor_plan(x)] for x in sub}.values())
+            real += extra[: max(0, len(sub) - len(real))]
+        ours = list({x.id: x for x in real if _floor_plan(x) in gt_by_fp}.values())
+        more = list({x.id: x for x in real if _floor_plan(x) not in gt_by_fp}.values())
+        unique = ours + more
+        where = {x.id: i for i, x in enumerate(unique)}
+        parts = [images.draw(GROUND_TRUTH, ours), images.draw(RESAMPLED, more)]
+        gt_index = np.concatenate([p[0] for p in parts])
+        gt_hashes = parts[0][1] + parts[1][1]
         real_index = gt_index[[where[x.id] for x in real]]
-        inputs = [hashes, [gt_hashes[where[x.id]] for x in real], opts.sca_folds, opts.sca_epochs,
-                  opts.sca_image_size, opts.seed, sca.VERSION]
+        real_hashes = [gt_hashes[where[x.id]] for x in real]
+        inputs = [hashes, real_hashes, opts.sca_folds, opts.sca_epochs, opts.sca_image_size, opts.seed, sca.VERSION]
         key = hashlib.sha256(json.dumps(inputs).encode()).hexdigest()
         saved = metrics_dir(run) / "sca" / f"{safe_name(s)}.json"
         result = None
@@ -362,16 +421,17 @@ def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[d
                 result = data
         if result is None:
             t0 = time.perf_counter()
-            groups = [_floor_plan(x) for x in sub]
-            r = sca.scene_classification_accuracy(topdown.colorize(index), groups, topdown.colorize(real_index),
-                                                  groups, folds=opts.sca_folds, epochs=opts.sca_epochs,
+            r = sca.scene_classification_accuracy(topdown.colorize(index), [_floor_plan(x) for x in sub],
+                                                  topdown.colorize(real_index), [_floor_plan(x) for x in real],
+                                                  folds=opts.sca_folds, epochs=opts.sca_epochs,
                                                   image_size=opts.sca_image_size, seed=opts.seed)  # fmt: skip
-            result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n}
+            result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n,
+                      "real": len(real)}  # fmt: skip
             with atomic_write(saved) as fh:
                 json.dump(result, fh, indent=2)
             if progress:
-                print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds in {time.perf_counter() - t0:.1f} s",
-                      flush=True)  # fmt: skip
+                print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds ({r.n} generated, {len(real)} real "
+                      f"images) in {time.perf_counter() - t0:.1f} s", flush=True)  # fmt: skip
         rows.append(_row(s, "sca", result["accuracy"], result["low"], result["high"], result["n"]))
     return rows
 

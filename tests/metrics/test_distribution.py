@@ -74,3 +74,26 @@ def test_the_fid_interval_brackets_the_value_for_a_shifted_set():
     value, low, high = distribution.fid_interval(x, y, groups, groups, replicates=200, rng=np.random.default_rng(0))
     assert low < value < high and value == pytest.approx(distribution.fid(x, y))
     assert low > 4  # the shift alone is 8
+
+
+def test_fid_infinity_removes_the_small_n_bias_that_plain_fid_has():
+    rng = np.random.default_rng(5)
+    d, n = 32, 60
+    x, y = rng.normal(size=(n, d)), rng.normal(size=(n, d))  # one distribution: the true FID is 0
+    plain = distribution.fid(x, y)
+    inf, lo, hi = distribution.fid_infinity_interval(x, y, [f"a{i}" for i in range(n)], [f"b{i}" for i in range(n)],
+                                                     replicates=20, rng=rng)  # fmt: skip
+    assert plain > 8  # its bias at this n (about 10 here)
+    assert lo <= 0 <= hi and abs(inf) < plain / 4
+    # a shift of 1 in every dimension: the true FID is d, which FID∞ finds and plain FID overshoots
+    z = rng.normal(size=(n, d)) + 1.0
+    shifted = distribution.fid_infinity(x, z, rng=rng)
+    assert abs(shifted - d) < abs(distribution.fid(x, z) - d) and abs(shifted - d) < 0.35 * d
+
+
+def test_fid_interval_without_shared_floor_plans_draws_each_side_alone(feats):
+    x, y = feats
+    value, lo, hi = distribution.fid_interval(x[:40], y[:40], [f"a{i}" for i in range(40)],
+                                              [f"b{i}" for i in range(40)], replicates=30,
+                                              rng=np.random.default_rng(0))  # fmt: skip
+    assert lo < value < hi

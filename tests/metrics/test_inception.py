@@ -33,6 +33,33 @@ def test_a_different_file_is_named_in_one_line_and_still_used(tiny_net, capsys):
     assert f.shape == (3, 2048) and np.allclose(f, 0.0)  # (128 - 128) / 128
 
 
+class ConvNet(torch.nn.Module):
+    """Convolutions with batch norm, what the inference passes fold: (B, 3, H, W) -> (B, 2048)."""
+
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.body = torch.nn.Sequential(torch.nn.Conv2d(3, 8, 3, stride=4), torch.nn.BatchNorm2d(8), torch.nn.ReLU(),
+                                        torch.nn.Conv2d(8, 16, 3, stride=4), torch.nn.BatchNorm2d(16))  # fmt: skip
+        for m in self.body:
+            if isinstance(m, torch.nn.BatchNorm2d):  # statistics that are not the identity
+                m.running_mean.uniform_(-0.5, 0.5)
+                m.running_var.uniform_(0.5, 2.0)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.body(x).mean((2, 3)).repeat(1, 128)
+
+
+def test_the_optimised_network_gives_the_plain_networks_features(tmp_path):
+    path = tmp_path / "conv.pt"
+    torch.jit.script(ConvNet().eval()).save(str(path))
+    net = inception.Inception(path, dev=torch.device("cpu"))
+    assert net.model is not net.plain  # the passes applied
+    imgs = np.random.default_rng(3).integers(0, 256, (4, 64, 64, 3), dtype=np.uint8)
+    fast, plain = net.features(imgs), net.features(imgs, plain=True)
+    assert np.abs(plain).max() > 0.1 and np.allclose(fast, plain, rtol=1e-4, atol=1e-5)
+
+
 def test_missing_or_broken_files_are_one_line_errors(tmp_path):
     with pytest.raises(EvalkitError, match="no such Inception network file"):
         inception.Inception(tmp_path / "nope.pt")
@@ -64,5 +91,7 @@ def test_the_shipped_network_is_the_reference_one():
         pytest.skip("evalkit[metrics] is not installed")
     net = inception.Inception(path, dev=torch.device("cpu"))
     assert net.sha1 == inception.SHA1
-    f = net.features(np.random.default_rng(0).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8))
+    imgs = np.random.default_rng(0).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
+    f = net.features(imgs)
     assert f.shape == (2, 2048) and np.isfinite(f).all() and (f >= 0).all()  # pool3 follows a ReLU
+    assert np.allclose(f, net.features(imgs, plain=True), rtol=1e-4, atol=1e-5)  # the optimised network's are equal
