@@ -275,6 +275,8 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
             lays = unique_ground_truth(lays)
         layouts[s] = spread_subset(lays, opts.layouts, opts.seed)
     rows: list[dict] = []
+    times: dict[str, float] = {}
+    t0 = time.perf_counter()
 
     # plausibility, per layout
     geo_names = ("navigability", "opening_clearance", "out_of_bounds")
@@ -296,6 +298,8 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
         with atomic_write(metrics_dir(run) / "geometry.csv") as fh:
             geo.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
 
+    times["plausibility"] = time.perf_counter() - t0
+
     # category KL
     if "ckl" in want:
         counts = {s: categories.count_matrix(layouts[s]) for s in sources}
@@ -303,10 +307,14 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
         rows.extend(category_kl_rows(counts, groups, opts))
 
     images = Images(run, opts.image_size)
-    if want & {"fid", "kid"}:
+    t0 = time.perf_counter()
+    if want & {"fid", "fid_inf", "kid"}:
         rows.extend(_fid_kid(run, layouts, images, opts, inception, want, progress))
+    times["fid/kid"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     if "sca" in want:
         rows.extend(_sca(run, layouts, images, opts, progress))
+    times["sca"] = time.perf_counter() - t0
 
     order = {m: i for i, m in enumerate((*METRICS, "access_reachable"))}
     table = pd.DataFrame(rows, columns=COLUMNS)
@@ -317,7 +325,9 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
         table.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
     if progress:
         print(format_table(table))
-        print(f"wrote {metrics_csv(run)} ({images.written} new images) in {time.perf_counter() - t_all:.1f} s")
+        parts = ", ".join(f"{k} {v:.1f} s" for k, v in times.items())
+        total = time.perf_counter() - t_all
+        print(f"wrote {metrics_csv(run)} ({images.written} new images) in {total:.1f} s ({parts})")
     return table
 
 

@@ -1,0 +1,138 @@
+"""Sanity statements about the metrics any reader can repeat on a run folder, each printed with its
+numbers and PASS or FAIL:
+
+1. two samples of real rooms are as alike as the metrics can say: FID∞ and KID of the ground
+   truth against the ground truth resampled (the training split) hold 0 within their 80 %
+   intervals (plain FID, biased upward at small n, is printed beside them; it is not expected to);
+2. the ``random`` sentinel is the worst source on FID, FID∞, KID, SCA, navigability and access;
+3. the source without the intersection check is worse than the one with it on out-of-bounds,
+   navigability and access.
+
+With ``--real N`` it also draws 2N rooms of the run's training split, splits them into two
+disjoint halves and prints FID, FID∞ and KID of one half against the other at several n up to N:
+how far from 0 each estimate sits, at what n (features are cached in the run folder).
+
+    nice -n 10 python benchmarks/metrics_sanity.py RUN [--real 120] [--no-compute]
+
+It computes RUN's metrics first where they are missing or stale (``evalkit metrics RUN``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+LOWER_IS_WORSE = {"sca": False, "navigability": True, "access_reachable": True}  # higher is worse otherwise
+
+
+def _get(table: pd.DataFrame, source: str, metric: str) -> pd.Series | None:
+    rows = table[(table["source"] == source) & (table["metric"] == metric)]
+    return rows.iloc[0] if len(rows) else None
+
+
+def _fmt(r: pd.Series) -> str:
+    ci = "" if math.isnan(r.ci_low) else f" [{r.ci_low:.4g}, {r.ci_high:.4g}]"
+    return f"{r.value:.4g}{ci} (n={int(r.n)})"
+
+
+def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -> list[tuple[str, object, str]]:
+    """``(statement, passed, numbers)`` for each check; passed is None when a value is missing and
+    "info" for a number printed beside a check, not expected to pass."""
+    out: list[tuple[str, object, str]] = []
+    gt = "ground-truth"
+    for metric in ("fid", "fid_inf", "kid"):
+        r = _get(table, gt, metric)
+        if r is None or math.isnan(r.value):
+            out.append((f"{metric}(ground truth, resampled) holds 0 in its interval", None, "no value"))
+            continue
+        ok = bool(r.ci_low <= 0 <= r.ci_high) if metric != "fid" else "info"
+        note = " (plain FID, biased upward at small n: for comparison)" if metric == "fid" else ""
+        out.append((f"{metric}(ground truth, ground truth resampled) holds 0 in its 80 % interval{note}", ok, _fmt(r)))
+    others = sorted(set(table["source"]) - {gt, random})
+    for metric in ("fid", "fid_inf", "kid", "sca", "navigability", "access_reachable"):
+        mine = _get(table, random, metric)
+        theirs = [(s, _get(table, s, metric)) for s in others]
+        theirs = [(s, r) for s, r in theirs if r is not None and not math.isnan(r.value)]
+        if mine is None or math.isnan(mine.value) or not theirs:
+            out.append((f"{random} has the worst {metric}", None, "no value"))
+            continue
+        lower = LOWER_IS_WORSE.get(metric, False)
+        s_worst, worst = (min if lower else max)(theirs, key=lambda t: t[1].value)
+        ok = bool(mine.value < worst.value) if lower else bool(mine.value > worst.value)
+        out.append((f"{random} has the worst {metric} ({'lowest' if lower else 'highest'})", ok,
+                    f"{random} {_fmt(mine)}; worst other: {s_worst} {_fmt(worst)}"))  # fmt: skip
+    for metric in ("out_of_bounds", "navigability", "access_reachable"):
+        a, b = _get(table, unchecked, metric), _get(table, checked, metric)
+        if a is None or b is None:
+            out.append((f"{unchecked} is worse than {checked} on {metric}", None, "no value"))
+            continue
+        lower = LOWER_IS_WORSE.get(metric, False)
+        ok = bool(a.value < b.value) if lower else bool(a.value > b.value)
+        apart = (a.ci_high < b.ci_low) if lower else (a.ci_low > b.ci_high)
+        numbers = f"{unchecked} {_fmt(a)}; {checked} {_fmt(b)}; intervals {'apart' if apart else 'overlap'}"
+        out.append((f"{unchecked} is worse than {checked} on {metric}", ok, numbers))
+    return out
+
+
+def real_against_real(run_dir: Path, n: int, seed: int) -> None:
+    """FID, FID∞ and KID between two disjoint samples of training-split rooms at several n."""
+    from evalkit.metrics import distribution, stage
+    from evalkit.metrics.inception import FeatureCache, Inception
+    from evalkit.run import RunFolder
+
+    run = RunFolder(run_dir)
+    opts = stage.options_for(run)
+    rooms = stage.training_layouts(run, 2 * n, seed + 1)
+    if not rooms or len(rooms) < 8:
+        print(f"--real: {run_dir} has no training split to draw from")
+        return
+    net = Inception(opts.inception)
+    cache = FeatureCache(stage.metrics_dir(run) / "features" / net.sha1[:12])
+    images = stage.Images(run, opts.image_size)
+    index, hashes = images.draw(stage.RESAMPLED, rooms)
+    feats = stage.inception_features(net, cache, index, hashes, progress=True)
+    half = len(rooms) // 2
+    a, b = feats[:half], feats[half : 2 * half]
+    ga, gb = [stage._floor_plan(x) for x in rooms[:half]], [stage._floor_plan(x) for x in rooms[half : 2 * half]]
+    rng = np.random.default_rng(seed)
+    print(f"\ntwo disjoint samples of training-split rooms ({half} each); the true value of every row is 0")
+    print(f"{'n':>5}{'FID':>10}{'FID∞ [80 % interval]':>32}{'KID ± sd':>26}")
+    for m in sorted({min(24, half), min(48, half), half}):
+        fid = distribution.fid(a[:m], b[:m])
+        inf, lo, hi = distribution.fid_infinity_interval(a[:m], b[:m], ga[:m], gb[:m], replicates=20, rng=rng)
+        kid, sd, _ = distribution.kid(a[:m], b[:m], subsets=100, subset_size=1000, rng=rng)
+        print(f"{m:>5}{fid:>10.2f}{f'{inf:.2f} [{lo:.2f}, {hi:.2f}]':>32}{f'{kid:.5f} ± {sd:.5f}':>26}")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--random", default="random", help="the sentinel source")
+    ap.add_argument("--checked", default="layoutenhancer-full")
+    ap.add_argument("--unchecked", default="layoutenhancer-full-nocheck")
+    ap.add_argument("--real", type=int, default=0, help="also compare two samples of N training rooms each")
+    ap.add_argument("--no-compute", action="store_true", help="read RUN/metrics.csv as it is")
+    args = ap.parse_args()
+
+    from evalkit.metrics import stage
+
+    if not args.no_compute:
+        stage.metrics_run(args.run, progress=False)
+    table = pd.read_csv(args.run / "metrics.csv")
+    results = statements(table, args.random, args.checked, args.unchecked)
+    for text, ok, numbers in results:
+        label = {None: "SKIP", "info": "INFO", True: "PASS", False: "FAIL"}[ok]
+        print(f"{label}  {text}\n      {numbers}")
+    print(f"\n{sum(ok is True for _, ok, _ in results)} PASS, {sum(ok is False for _, ok, _ in results)} FAIL, "
+          f"{sum(ok is None for _, ok, _ in results)} SKIP")  # fmt: skip
+    if args.real:
+        real_against_real(args.run, args.real, stage.options_for(stage.RunFolder(args.run)).seed)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
