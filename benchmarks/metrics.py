@@ -4,7 +4,9 @@
   (evalkit.plot) for the same layouts: images per second and the ratio (target >= 2,000/s);
 - plausibility (navigability, clearance, out-of-bounds) in batches: layouts per second;
 - Inception features (the FID network, 299²) on this machine's CPU (or GPU): images per second,
-  measured on a sample and extrapolated to 5,000, as the ratio to the raster.
+  measured on a sample and extrapolated to 5,000, as the ratio to the raster; the network as
+  evalkit runs it (frozen, optimised for inference) beside the network as loaded, with the ratio
+  and the largest difference of their features.
 
 Wall-clock and CPU-time rates are both printed: on a shared machine the wall clock mostly
 measures the other tenants.
@@ -68,10 +70,26 @@ def main() -> None:
     net = inception.Inception(path)
     imgs = topdown.colorize(index[: args.inception])
     net.features(imgs[:2])  # warm-up
-    _, wi, ci = timed(lambda: net.features(imgs))
-    rate = args.inception / wi
-    print(f"inception pool3 features on {net.device}: {rate:.2f} images/s wall, {args.inception / ci:.2f}/s CPU "
-          f"({args.inception} images; 5,000 would take {5000 / rate / 60:.0f} min)")  # fmt: skip
+    net.features(imgs[:2], plain=True)
+    # alternate the two, so a change in the machine's load falls on both alike
+    half = max(1, args.inception // 2)
+    wi = wp = ci = 0.0
+    fast, plain = [], []
+    for i, part in enumerate((imgs[:half], imgs[half:])):
+        for which in ("fast", "plain")[:: 1 if i % 2 == 0 else -1]:
+            f, w, c = timed(lambda p=part, k=which: net.features(p, plain=k == "plain"))
+            if which == "fast":
+                fast.append(f)
+                wi, ci = wi + w, ci + c
+            else:
+                plain.append(f)
+                wp += w
+    fast, plain = np.concatenate(fast), np.concatenate(plain)
+    rate, rate_plain = len(imgs) / wi, len(imgs) / wp
+    print(f"inception pool3 features on {net.device}: {rate:.2f} images/s wall, {len(imgs) / ci:.2f}/s CPU "
+          f"({len(imgs)} images; 5,000 would take {5000 / rate / 60:.0f} min)")  # fmt: skip
+    print(f"  the network as loaded: {rate_plain:.2f} images/s wall; ratio optimised / plain {rate / rate_plain:.2f}x; "
+          f"largest feature difference {np.abs(fast - plain).max():.2e} (features up to {np.abs(plain).max():.2f})")
     print(f"ratio raster / inception: {len(layouts) / wall / rate:,.0f}x")
 
 

@@ -110,11 +110,15 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
     _write_table(wide, out / "tables" / "metrics_by_source.csv")
     present = set(metrics["metric"])
     figs = []
-    if present & {"fid", "kid"}:
-        figs.append({**figures.fid_kid_chart(metrics, order, out / "figures"), "alt": "FID and KID per source",
-                     "table": "metrics.csv", "source": src,
-                     "caption": "FID and KID of each source's top-down images against the ground truth's; the "
-                                "ground-truth row compares two halves of its own floor plans."})  # fmt: skip
+    resampled = (run.root / "metrics" / "topdown" / "ground-truth-resampled").is_dir()
+    gt_is = ("as many rooms of the data set's training split (the ground truth resampled)" if resampled
+             else "two halves of its own floor plans")  # fmt: skip
+    if present & {"fid", "fid_inf", "kid"}:
+        label = "ground truth, resampled" if resampled else "ground truth, half vs half"
+        figs.append({**figures.fid_kid_chart(metrics, order, out / "figures", gt_label=label),
+                     "alt": "FID, FID∞ and KID per source", "table": "metrics.csv", "source": src,
+                     "caption": f"FID, FID∞ and KID of each source's top-down images against the ground truth's; "
+                                f"the ground-truth row compares it with {gt_is}."})  # fmt: skip
     if "sca" in present:
         figs.append({**figures.sca_chart(metrics, order, out / "figures"), "alt": "scene classification accuracy",
                      "table": "metrics.csv", "source": src,
@@ -126,18 +130,23 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
     n = metrics.groupby("metric")["n"].max().to_dict()
     text = ("The metrics the field reports beside a user study (evalkit metrics). FID and KID compare Inception "
             "features of 256² top-down images with the ground truth's (n images per source beside every value; FID "
-            "is biased upward at small n, KID is not); SCA is the test accuracy of a small CNN telling a source's "
-            "images from the ground truth's over 5 folds split by floor plan (50 % = indistinguishable); category "
+            "is biased upward at small n, KID is not; FID∞ is FID with that 1/n bias extrapolated away over subset "
+            "sizes, Chong & Forsyth 2020); SCA is the balanced test accuracy of a small CNN telling a source's "
+            "images from real rooms' (the ground truth and, where the data set has one, its training split) over 5 "
+            "folds split by floor plan (50 % = indistinguishable); category "
             "KL is KL(ground truth || source) of furniture-category frequencies; navigability is the share of free "
             "floor (furniture dilated by a person's radius) reachable from the doors, openings blocked the share of "
             "door swings and window fronts under furniture, out of bounds the share of footprint outside the floor "
-            "plan. The ground-truth rows of FID, KID and category KL compare two halves of its floor plans: what two "
-            "samples of one distribution reach at that n.")
+            f"plan. The ground-truth rows of FID, FID∞ and KID compare it with {gt_is}, that of category KL two "
+            "halves of its floor plans: what two samples of one distribution reach at that n.")
     n_fid = int(metrics.loc[metrics["metric"] == "fid", "n"].max()) if "fid" in present else 0
     n_geo = int(n.get("navigability", 0))
     if n_fid and n_geo and n_fid < n_geo:
-        text += (f" FID and KID use a per-source subset of {n_fid} layouts spread over the floor plans (the "
+        text += (f" FID, FID∞ and KID use a per-source subset of {n_fid} layouts spread over the floor plans (the "
                  f"[metrics] image_layouts option), the plausibility metrics up to {n_geo} per source.")
+    n_sca = int(n.get("sca", 0))
+    if n_sca and n_geo and n_sca < n_geo:
+        text += f" SCA uses a per-source subset of {n_sca} layouts (the [metrics] sca_layouts option)."
     headline["metrics"] = {m: dict(zip(part["source"], part["value"], strict=True))
                            for m, part in metrics.groupby("metric", sort=False)}  # fmt: skip
     return {"id": "metrics", "title": "Distribution and plausibility", "text": text, "figures": figs,

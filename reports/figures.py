@@ -195,16 +195,19 @@ def _interval_panel(ax, part: pd.DataFrame, order: list[str], xlabel: str, zero:
     ax.grid(axis="x", alpha=0.3)
 
 
-def fid_kid_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path) -> dict[str, str]:
-    """FID and KID of each source against the ground truth, with their intervals."""
-    fig, axes = plt.subplots(1, 2, figsize=(10, 0.42 * len(order) + 1.6), sharey=False)
-    _interval_panel(axes[0], metrics[metrics["metric"] == "fid"], order,
-                    "FID vs ground truth (80 % bootstrap spread; lower is better)", zero=0.0,
-                    gt_label="ground truth, half vs half")  # fmt: skip
-    _interval_panel(axes[1], metrics[metrics["metric"] == "kid"], order,
-                    "KID vs ground truth (mean ± sd over subsets)", zero=0.0,
-                    gt_label="ground truth, half vs half")  # fmt: skip
-    axes[1].set_yticklabels([])
+def fid_kid_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path, gt_label: str = "ground truth, resampled"
+                  ) -> dict[str, str]:  # fmt: skip
+    """FID, FID∞ (where computed) and KID of each source against the ground truth, with intervals."""
+    panels = [("fid", "FID vs ground truth (80 % bootstrap spread; lower is better)"),
+              ("fid_inf", "FID∞ vs ground truth (1/n bias removed; 80 % half-sample interval)"),
+              ("kid", "KID vs ground truth (mean ± sd over subsets)")]  # fmt: skip
+    panels = [(m, x) for m, x in panels if (metrics["metric"] == m).any()]
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 0.42 * len(order) + 1.6), sharey=False,
+                             squeeze=False)  # fmt: skip
+    for i, (ax, (m, xlabel)) in enumerate(zip(axes[0], panels, strict=True)):
+        _interval_panel(ax, metrics[metrics["metric"] == m], order, xlabel, zero=0.0, gt_label=gt_label)
+        if i:
+            ax.set_yticklabels([])
     fig.tight_layout()
     return _save(fig, out_dir, "fid_kid")
 

@@ -103,7 +103,8 @@ def optimized(model: torch.jit.ScriptModule, dev: torch.device) -> torch.jit.Scr
     (benchmarks/metrics.py measures it), with features equal to the plain network's within float
     error (tests/metrics/test_inception.py). The plain network where a pass does not apply."""
     try:
-        with torch.no_grad():
+        with torch.no_grad(), warnings.catch_warnings():  # TorchScript's deprecation notices say nothing to a user
+            warnings.simplefilter("ignore", DeprecationWarning)
             frozen = torch.jit.freeze(model)
             return torch.jit.optimize_for_inference(frozen) if dev.type == "cpu" else frozen
     except (RuntimeError, AttributeError, TypeError):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from evalkit.metrics import sca
 
@@ -39,3 +40,21 @@ def test_the_same_seed_gives_the_same_accuracy():
     r1 = sca.scene_classification_accuracy(a, groups, b, groups, folds=5, epochs=2, image_size=16, seed=4)
     r2 = sca.scene_classification_accuracy(a, groups, b, groups, folds=5, epochs=2, image_size=16, seed=4)
     assert r1.folds == r2.folds
+
+
+def test_the_gpu_is_chosen_where_present_and_the_data_goes_to_the_chosen_device(monkeypatch):
+    from evalkit.metrics import inception
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert sca.device().type == "cuda" and inception.device().type == "cuda"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert sca.device().type == "cpu" and inception.device().type == "cpu"
+    seen = []
+    monkeypatch.setattr(sca, "device", lambda: torch.device("cpu"))
+    real_folds = sca._folds
+    monkeypatch.setattr(sca, "_folds", lambda x, y, *a: seen.append((x.device, y.device)) or real_folds(x, y, *a))
+    rng = np.random.default_rng(2)
+    groups = [f"fp{i // 2}" for i in range(20)]
+    sca.scene_classification_accuracy(images(20, 40, rng), groups, images(20, 0, rng), groups, folds=5, epochs=1,
+                                      image_size=16, seed=0)  # fmt: skip
+    assert seen == [(torch.device("cpu"), torch.device("cpu"))]
