@@ -290,6 +290,13 @@ def _allowed_tables() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return values, cat_free, cat_fixed
 
 
+def _categories_allowed(slots: _Slots, idx: torch.Tensor) -> torch.Tensor:
+    """(R, V) the tokens the slots may draw at a category position: doors and windows only where
+    the condition does not fix them, and no category the layout found a dead end at there."""
+    _, cat_free, cat_fixed = _allowed_tables()
+    return torch.where(slots.fixed[idx].unsqueeze(1), cat_fixed, cat_free) & ~slots.dead[idx]
+
+
 @torch.no_grad()
 def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options: DecodeOptions = DecodeOptions(),
            stats: DecodeStats | None = None) -> list[JobResult]:  # fmt: skip
@@ -451,15 +458,14 @@ def _advance(slots: _Slots, cache: KVCache, a: torch.Tensor, q: torch.Tensor, lg
     """Fill position ``q`` of the slots ``a`` from their next-token logits ``lg``: a forced prefix
     token, an arg-max attribute or a draw; then the memo of known failures, the room of an
     unconditional layout, and the intersection check of the objects this completes."""
-    values_ok, cat_free, cat_fixed = _allowed_tables()
+    values_ok = _allowed_tables()[0]
     forced = q < slots.prefix_len[a]
     is_cat = (q % tk.ROW == 0) & ~forced
     row_cat = slots.seq[a, (q // tk.ROW) * tk.ROW]
     furn_attr = ~forced & ~is_cat & _FURNITURE[row_cat]
     use_argmax = furn_attr if options.attributes == "argmax" else torch.zeros_like(furn_attr)
     need_draw = ~forced & ~use_argmax
-    cat_ok = torch.where(slots.fixed[a].unsqueeze(1), cat_fixed, cat_free) & ~slots.dead[a]
-    allowed = torch.where(is_cat.unsqueeze(1), cat_ok, values_ok)
+    allowed = torch.where(is_cat.unsqueeze(1), _categories_allowed(slots, a), values_ok)
     tok = torch.where(forced, slots.prefix[a, q.clamp(max=tk.SEQ_LEN)], torch.zeros_like(q))
     if use_argmax.any():
         am = lg[:, : tk.VALUE_BINS].argmax(-1)
@@ -1082,10 +1088,9 @@ def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.T
     token put in place, the known failures drawn before it, and whether the draws were spent (the
     token is then the last known failure, not yet counted).
     """
-    values_ok, cat_free, cat_fixed = _allowed_tables()
+    values_ok = _allowed_tables()[0]
     is_cat = pos % tk.ROW == 0
-    cat_ok = torch.where(slots.fixed[idx].unsqueeze(1), cat_fixed, cat_free) & ~slots.dead[idx]
-    allowed = torch.where(is_cat.unsqueeze(1), cat_ok, values_ok)
+    allowed = torch.where(is_cat.unsqueeze(1), _categories_allowed(slots, idx), values_ok)
     R = len(idx)
     k = torch.ones(R, dtype=torch.long)
     if fails is not None:
