@@ -1,10 +1,13 @@
 """Sanity statements about the metrics any reader can repeat on a run folder, each printed with its
 numbers and PASS or FAIL:
 
-1. two samples of real rooms are as alike as the metrics can say: FID∞ and KID of the ground
-   truth against the ground truth resampled (the training split) hold 0 within their 80 %
-   intervals (plain FID, biased upward at small n, is printed beside them; it is not expected to);
-2. the ``random`` sentinel is the worst source on FID, FID∞, KID, SCA, navigability and access;
+1. two samples of real rooms are as alike as the metrics can say: FID excess and KID of the
+   ground truth against the ground truth resampled (the training split) hold 0 within their
+   intervals (plain FID, biased upward at small n, and FID∞ where computed are printed beside
+   them; they are not expected to at a demo's n);
+2. the ``random`` sentinel is the worst source on FID, KID, SCA, navigability and access (FID
+   excess is a test statistic, how far FID sits above its same-distribution null, and that null
+   widens with a source's own spread: it tells whether two sets differ, not which differs more);
 3. the source without the intersection check is worse than the one with it on out-of-bounds,
    navigability and access.
 
@@ -44,17 +47,22 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
     "info" for a number printed beside a check, not expected to pass."""
     out: list[tuple[str, object, str]] = []
     gt = "ground-truth"
-    for metric in ("fid", "fid_inf", "kid"):
+    info = {"fid": " (plain FID, biased upward at small n: for comparison)",
+            "fid_inf": " (FID∞: its line in 1/n needs n far above a demo's: for comparison)"}
+    for metric in ("fid", "fid_excess", "fid_inf", "kid"):
         r = _get(table, gt, metric)
         if r is None or math.isnan(r.value):
-            out.append((f"{metric}(ground truth, resampled) holds 0 in its interval", None, "no value"))
+            if metric != "fid_inf":  # on request only
+                out.append((f"{metric}(ground truth, resampled) holds 0 in its interval", None, "no value"))
             continue
-        ok = bool(r.ci_low <= 0 <= r.ci_high) if metric != "fid" else "info"
-        note = " (plain FID, biased upward at small n: for comparison)" if metric == "fid" else ""
-        out.append((f"{metric}(ground truth, ground truth resampled) holds 0 in its 80 % interval{note}", ok, _fmt(r)))
+        ok = bool(r.ci_low <= 0 <= r.ci_high) if metric not in info else "info"
+        note = info.get(metric, "")
+        out.append((f"{metric}(ground truth, ground truth resampled) holds 0 in its interval{note}", ok, _fmt(r)))
     others = sorted(set(table["source"]) - {gt, random})
     for metric in ("fid", "fid_inf", "kid", "sca", "navigability", "access_reachable"):
         mine = _get(table, random, metric)
+        if metric == "fid_inf" and mine is None:
+            continue
         theirs = [(s, _get(table, s, metric)) for s in others]
         theirs = [(s, r) for s, r in theirs if r is not None and not math.isnan(r.value)]
         if mine is None or math.isnan(mine.value) or not theirs:
@@ -79,7 +87,7 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
 
 
 def real_against_real(run_dir: Path, n: int, seed: int) -> None:
-    """FID, FID∞ and KID between two disjoint samples of training-split rooms at several n."""
+    """FID, FID excess, FID∞ and KID between two disjoint samples of training-split rooms at several n."""
     from evalkit.metrics import distribution, stage
     from evalkit.metrics.inception import FeatureCache, Inception
     from evalkit.run import RunFolder
@@ -100,12 +108,14 @@ def real_against_real(run_dir: Path, n: int, seed: int) -> None:
     ga, gb = [stage._floor_plan(x) for x in rooms[:half]], [stage._floor_plan(x) for x in rooms[half : 2 * half]]
     rng = np.random.default_rng(seed)
     print(f"\ntwo disjoint samples of training-split rooms ({half} each); the true value of every row is 0")
-    print(f"{'n':>5}{'FID':>10}{'FID∞ [80 % interval]':>32}{'KID ± sd':>26}")
+    print(f"{'n':>5}{'FID':>10}{'FID excess [80 %]':>28}{'FID∞ [80 % interval]':>32}{'KID ± sd':>26}")
     for m in sorted({min(24, half), min(48, half), half}):
         fid = distribution.fid(a[:m], b[:m])
         inf, lo, hi = distribution.fid_infinity_interval(a[:m], b[:m], ga[:m], gb[:m], replicates=20, rng=rng)
+        ex, elo, ehi = distribution.fid_excess(a[:m], b[:m], permutations=200, rng=rng)
         kid, sd, _ = distribution.kid(a[:m], b[:m], subsets=100, subset_size=1000, rng=rng)
-        print(f"{m:>5}{fid:>10.2f}{f'{inf:.2f} [{lo:.2f}, {hi:.2f}]':>32}{f'{kid:.5f} ± {sd:.5f}':>26}")
+        print(f"{m:>5}{fid:>10.2f}{f'{ex:.2f} [{elo:.2f}, {ehi:.2f}]':>28}{f'{inf:.2f} [{lo:.2f}, {hi:.2f}]':>32}"
+              f"{f'{kid:.5f} ± {sd:.5f}':>26}")
 
 
 def main() -> int:

@@ -6,11 +6,18 @@ Mechanical Turk, or export the local server's) → study analyze → report.
 A stage is up to date when its outputs exist and are newer than its inputs (as ``make`` decides);
 ``generate`` and ``render`` resume by themselves, file by file. The ``[pipeline]`` section chooses
 what runs: ``render = true|false``, ``metrics = true|false``, ``study = "simulate" | "collect" | "local" | "none"``.
+
+The metrics stage needs nothing that render and the study make, and they need nothing of it: it
+runs beside them, in a process of its own with its output in ``RUN/metrics/log.txt``, and the
+report waits for it. Each leaves a core idle at times (the scene classifier trains on one thread,
+the renderer waits on its encoder), so together they end sooner than one after the other.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -32,6 +39,7 @@ class Stage:
     inputs: Callable[[RunFolder], list[Path]]
     outputs: Callable[[RunFolder], list[Path]]
     always: bool = False  # stages that resume by themselves run every time (they skip finished work)
+    beside: bool = False  # runs in a process of its own beside the stages after it, up to the report
 
 
 def _files(*paths: Path, pattern: str = "*") -> list[Path]:
@@ -65,7 +73,7 @@ def stages_for(config: Path, run: RunFolder, settings: dict, workers: int | None
     if settings["metrics"]:
         out.append(Stage("metrics", lambda r: ["metrics", str(r.root)],
                          lambda r: [*_files(r.layouts_dir, pattern="*.jsonl"), r.config_path],
-                         lambda r: [r.root / "metrics.csv"]))  # fmt: skip
+                         lambda r: [r.root / "metrics.csv"], beside=True))  # fmt: skip
     if settings["render"]:
         out.append(Stage("render", lambda r: ["render", str(r.root), *w], lambda r: [r.sets_csv],
                          lambda r: [r.renders_dir], always=True))  # fmt: skip
@@ -102,20 +110,69 @@ def run_pipeline(config: str | Path, *, folder: str | Path | None = None, worker
     run = RunFolder(cfg.folder)
     stages = stages_for(Path(cfg.path), run, settings, workers)
     t_all = time.perf_counter()
-    for i, stage in enumerate(stages, start=1):
-        head = f"[{i}/{len(stages)}] {stage.name}"
-        if not force and not stage.always and up_to_date(stage.inputs(run), stage.outputs(run)):
-            print(f"{head}: up to date", flush=True)
-            continue
-        print(f"{head} ...", flush=True)
-        t0 = time.perf_counter()
-        code = cli_main(stage.argv(run))
-        if code != 0:
-            raise EvalkitError(f"pipeline stopped: stage {stage.name!r} failed (exit status {code})")
-        print(f"{head}: done in {time.perf_counter() - t0:.1f} s", flush=True)
+    background: list[_Beside] = []
+    try:
+        for i, stage in enumerate(stages, start=1):
+            head = f"[{i}/{len(stages)}] {stage.name}"
+            if stage.name == "report":
+                for b in background:
+                    b.wait()
+                background = []
+            if not force and not stage.always and up_to_date(stage.inputs(run), stage.outputs(run)):
+                print(f"{head}: up to date", flush=True)
+                continue
+            if stage.beside and stages[i].name != "report":
+                background.append(_Beside(head, stage, run))
+                continue
+            print(f"{head} ...", flush=True)
+            t0 = time.perf_counter()
+            code = cli_main(stage.argv(run))
+            if code != 0:
+                raise EvalkitError(f"pipeline stopped: stage {stage.name!r} failed (exit status {code})")
+            print(f"{head}: done in {time.perf_counter() - t0:.1f} s", flush=True)
+        for b in background:
+            b.wait()
+    finally:
+        for b in background:  # a stage failed, or the run was interrupted: stop the ones beside it
+            b.stop()
     print(f"pipeline finished in {time.perf_counter() - t_all:.1f} s")
     print(f"report: {(run.report_dir / 'index.html').resolve()}")
     return run
+
+
+def _command(argv: list[str]) -> list[str]:
+    return [sys.executable, "-m", "evalkit", *argv]
+
+
+class _Beside:
+    """A stage running in a process of its own (``python -m evalkit ...``), its output in a log."""
+
+    def __init__(self, head: str, stage: Stage, run: RunFolder):
+        self.head, self.name = head, stage.name
+        self.log = run.root / stage.name / "log.txt"
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        self.t0 = time.perf_counter()
+        with open(self.log, "wb") as fh:
+            self.proc = subprocess.Popen(_command(stage.argv(run)), stdout=fh,
+                                         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)  # fmt: skip
+        print(f"{head} ... beside the stages after it (output: {self.log})", flush=True)
+
+    def wait(self) -> None:
+        code = self.proc.wait()
+        if code != 0:
+            tail = self.log.read_text(encoding="utf-8", errors="replace").strip().splitlines()[-1:] or [""]
+            raise EvalkitError(f"pipeline stopped: stage {self.name!r} failed (exit status {code}; "
+                               f"{self.log}: {tail[0]})")  # fmt: skip
+        print(f"{self.head}: done in {time.perf_counter() - self.t0:.1f} s", flush=True)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
 
 
 def register(sub: argparse._SubParsersAction) -> None:

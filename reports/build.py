@@ -113,11 +113,11 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
     resampled = (run.root / "metrics" / "topdown" / "ground-truth-resampled").is_dir()
     gt_is = ("as many rooms of the data set's training split (the ground truth resampled)" if resampled
              else "two halves of its own floor plans")  # fmt: skip
-    if present & {"fid", "fid_inf", "kid"}:
+    if present & {"fid", "fid_excess", "fid_inf", "kid"}:
         label = "ground truth, resampled" if resampled else "ground truth, half vs half"
         figs.append({**figures.fid_kid_chart(metrics, order, out / "figures", gt_label=label),
-                     "alt": "FID, FID∞ and KID per source", "table": "metrics.csv", "source": src,
-                     "caption": f"FID, FID∞ and KID of each source's top-down images against the ground truth's; "
+                     "alt": "FID, FID excess and KID per source", "table": "metrics.csv", "source": src,
+                     "caption": f"FID, FID excess and KID of each source's top-down images against the ground truth's; "
                                 f"the ground-truth row compares it with {gt_is}."})  # fmt: skip
     if "sca" in present:
         figs.append({**figures.sca_chart(metrics, order, out / "figures"), "alt": "scene classification accuracy",
@@ -130,19 +130,19 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
     n = metrics.groupby("metric")["n"].max().to_dict()
     text = ("The metrics the field reports beside a user study (evalkit metrics). FID and KID compare Inception "
             "features of 256² top-down images with the ground truth's (n images per source beside every value; FID "
-            "is biased upward at small n, KID is not; FID∞ is FID with that 1/n bias extrapolated away over subset "
-            "sizes, Chong & Forsyth 2020); SCA is the balanced test accuracy of a small CNN telling a source's "
+            "is biased upward at small n, KID is not; FID excess is FID less what two samples of one distribution "
+            "give at the same n, from random splits of the pooled images, so 0 means as alike as that); SCA is the balanced test accuracy of a small CNN telling a source's "
             "images from real rooms' (the ground truth and, where the data set has one, its training split) over 5 "
             "folds split by floor plan (50 % = indistinguishable); category "
             "KL is KL(ground truth || source) of furniture-category frequencies; navigability is the share of free "
             "floor (furniture dilated by a person's radius) reachable from the doors, openings blocked the share of "
             "door swings and window fronts under furniture, out of bounds the share of footprint outside the floor "
-            f"plan. The ground-truth rows of FID, FID∞ and KID compare it with {gt_is}, that of category KL two "
+            f"plan. The ground-truth rows of FID, FID excess and KID compare it with {gt_is}, that of category KL two "
             "halves of its floor plans: what two samples of one distribution reach at that n.")
     n_fid = int(metrics.loc[metrics["metric"] == "fid", "n"].max()) if "fid" in present else 0
     n_geo = int(n.get("navigability", 0))
     if n_fid and n_geo and n_fid < n_geo:
-        text += (f" FID, FID∞ and KID use a per-source subset of {n_fid} layouts spread over the floor plans (the "
+        text += (f" FID, FID excess and KID use a per-source subset of {n_fid} layouts spread over the floor plans (the "
                  f"[metrics] image_layouts option), the plausibility metrics up to {n_geo} per source.")
     n_sca = int(n.get("sca", 0))
     if n_sca and n_geo and n_sca < n_geo:
@@ -152,6 +152,69 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
     return {"id": "metrics", "title": "Distribution and plausibility", "text": text, "figures": figs,
             "tables": [{"file": "metrics_by_source.csv", "source": src, "html": _html_table(wide),
                         "note": "value [interval] (n)"}]}  # fmt: skip
+
+
+
+def _example_rows(run: RunFolder, sets: pd.DataFrame | None, cfg: dict, order: list[str], out: Path,
+                  examples: int) -> tuple[list[dict], list]:  # fmt: skip
+    """Example renders and plans: the same sets for every source. Returns the rows of the examples
+    table and the layouts whose plans it shows."""
+    render_rows, to_plot = [], []
+    for sid in _study_sets(run, sets, cfg)[:examples]:
+        fp, _, var = sid.rpartition("/")
+        cells = []
+        for s in order:
+            lid = layout_id(fp, s, int(var))
+            stem = run.render_stem(s, lid)
+            poster = stem.with_suffix(".png") if stem.with_suffix(".png").exists() else None
+            video = stem.with_suffix(".mp4") if stem.with_suffix(".mp4").exists() else None
+            lays = read_layouts(run.layouts_path(s, fp)) if run.layouts_path(s, fp).exists() else []
+            lay = next((x for x in lays if x.id == lid), None)
+            if lay is not None:
+                to_plot.append(lay)
+            cells.append({"poster": os.path.relpath(poster, out) if poster else None,
+                          "video": os.path.relpath(video, out) if video else None, "alt": f"{s} {sid}",
+                          "plan": f"plans/{safe_name(lid)}.png" if lay is not None else None})  # fmt: skip
+        render_rows.append({"set_id": sid, "cells": cells})
+    return render_rows, to_plot
+
+
+PLANS_IN_BACKGROUND = 8  # at least this many plans are drawn in a process of their own
+
+
+def _draw_plans(layouts: list, folder: str) -> None:
+    plot.plot_layouts(layouts, folder, names=[safe_name(x.id) for x in layouts])
+
+
+class _Examples:
+    """The example plans, drawn in a second process while the report's figures are drawn here
+    (each plan is about a second of matplotlib: the largest part of a report); few are drawn here."""
+
+    def __init__(self, rows: list[dict], layouts: list, folder: Path):
+        self.rows, self.pool, self.future = rows, None, None
+        if len(layouts) >= PLANS_IN_BACKGROUND:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawned, not forked: the parent has torch's thread pools running
+            self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            self.future = self.pool.submit(_draw_plans, layouts, str(folder))
+        else:
+            _draw_plans(layouts, str(folder))
+
+    def result(self) -> list[dict]:
+        if self.future is not None:
+            try:
+                self.future.result()
+            finally:
+                self.pool.shutdown()
+        return self.rows
+
+
+def _start_examples(run: RunFolder, sets: pd.DataFrame | None, cfg: dict, order: list[str], out: Path,
+                    examples: int) -> _Examples:  # fmt: skip
+    rows, layouts = _example_rows(run, sets, cfg, order, out, examples)
+    return _Examples(rows, layouts, out / "plans")
 
 
 def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
@@ -171,6 +234,7 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     lay_src = tables.rel(run, run.layouts_dir) + "/"
     sets_src = tables.rel(run, run.sets_csv)
     sections: list[dict] = []
+    examples_rows = _start_examples(run, sets, cfg, order, out, examples)
 
     # ergonomics: the study's scenes (kept sets) first, as the paper does, then every complete layout
     ergo_all = tables.ergo_by_source(scores)
@@ -328,25 +392,7 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
         sections.append(_metrics_section(run, metrics, order, out, headline))
         sources_used.append(tables.rel(run, run.root / "metrics.csv"))
 
-    # example renders and plans: the same sets for every source
-    render_rows = []
-    for sid in _study_sets(run, sets, cfg)[:examples]:
-        fp, _, var = sid.rpartition("/")
-        cells, to_plot = [], []
-        for s in order:
-            lid = layout_id(fp, s, int(var))
-            stem = run.render_stem(s, lid)
-            poster = stem.with_suffix(".png") if stem.with_suffix(".png").exists() else None
-            video = stem.with_suffix(".mp4") if stem.with_suffix(".mp4").exists() else None
-            lays = read_layouts(run.layouts_path(s, fp)) if run.layouts_path(s, fp).exists() else []
-            lay = next((x for x in lays if x.id == lid), None)
-            if lay is not None:
-                to_plot.append(lay)
-            cells.append({"poster": os.path.relpath(poster, out) if poster else None,
-                          "video": os.path.relpath(video, out) if video else None, "alt": f"{s} {sid}",
-                          "plan": f"plans/{safe_name(lid)}.png" if lay is not None else None})  # fmt: skip
-        plot.plot_layouts(to_plot, out / "plans", names=[safe_name(x.id) for x in to_plot])
-        render_rows.append({"set_id": sid, "cells": cells})
+    render_rows = examples_rows.result()  # the plans drawn beside the figures
 
     with atomic_write(out / "headline.json") as fh:
         json.dump({"sources": sources_used, **headline}, fh, indent=2, sort_keys=True, default=float)

@@ -197,8 +197,10 @@ def _interval_panel(ax, part: pd.DataFrame, order: list[str], xlabel: str, zero:
 
 def fid_kid_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path, gt_label: str = "ground truth, resampled"
                   ) -> dict[str, str]:  # fmt: skip
-    """FID, FID∞ (where computed) and KID of each source against the ground truth, with intervals."""
+    """FID, FID excess, FID∞ (each where computed) and KID of each source against the ground truth,
+    with intervals."""
     panels = [("fid", "FID vs ground truth (80 % bootstrap spread; lower is better)"),
+              ("fid_excess", "FID excess over two samples of one distribution (80 % permutation range)"),
               ("fid_inf", "FID∞ vs ground truth (1/n bias removed; 80 % half-sample interval)"),
               ("kid", "KID vs ground truth (mean ± sd over subsets)")]  # fmt: skip
     panels = [(m, x) for m, x in panels if (metrics["metric"] == m).any()]

@@ -15,7 +15,18 @@
   are subsampled here by the same fraction (the ground truth is small too), and the abscissa is
   ``1/n1 + 1/n2``. Its interval comes from half-samples (:func:`fid_infinity_interval`).
 
-FID is biased upward at small n; KID and FID∞ are not (to first order). Every value goes out with its n.
+- FID excess (:func:`fid_excess`): FID minus the FID that two samples of one distribution give
+  at the same sizes, estimated by splitting the pooled images at random into sides of the two
+  sizes (a permutation null). Its interval ``[fid - q_hi, fid - q_lo]`` from the null's central
+  quantiles holds 0 with the interval's probability when both sides come from one distribution,
+  at any n: a calibrated "as alike as two samples of the same rooms", where FID∞'s line in 1/n
+  is not yet straight (n far below FID's 2,048 dimensions). Where the sides differ, the pooled
+  null is a mixture's, wider than either side's, so the excess errs towards 0 and more so for a
+  source whose own images spread more: it says whether two sets differ at this n, not which of
+  several differs most (FID and KID rank).
+
+FID is biased upward at small n; KID, FID excess and FID∞ are not (FID∞ to first order, and only
+once n is large). Every value goes out with its n.
 """
 
 from __future__ import annotations
@@ -154,6 +165,31 @@ def fid_infinity_interval(x: np.ndarray, y: np.ndarray, x_groups: Sequence, y_gr
         return value, float("nan"), float("nan")
     half_width = float(stats.norm.ppf((1 + level) / 2) * np.std(reps, ddof=1))
     return value, value - half_width, value + half_width
+
+
+def fid_null(x: np.ndarray, y: np.ndarray, *, permutations: int, rng: np.random.Generator) -> np.ndarray:
+    """FIDs of ``permutations`` random splits of the pooled ``x`` and ``y`` into sides of their
+    sizes: what FID gives at these sizes when both sides come from one distribution."""
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    pooled, n1 = np.concatenate([x, y]), len(x)
+    out = np.empty(permutations)
+    for i in range(permutations):
+        order = rng.permutation(len(pooled))
+        out[i] = fid(pooled[order[:n1]], pooled[order[n1:]])
+    return out
+
+
+def fid_excess(x: np.ndarray, y: np.ndarray, *, permutations: int, rng: np.random.Generator,
+               level: float = 0.8) -> tuple[float, float, float]:  # fmt: skip
+    """``(excess, low, high)``: FID minus the mean of its permutation null (:func:`fid_null`), and
+    the interval ``[fid - q_hi, fid - q_lo]`` from the null's central ``level`` quantiles."""
+    if min(len(x), len(y)) < 2:
+        raise ValueError(f"FID excess needs at least two images on each side, got {len(x)} and {len(y)}")
+    value = fid(x, y)
+    null = fid_null(x, y, permutations=permutations, rng=rng)
+    q_lo, q_hi = np.quantile(null, [(1 - level) / 2, (1 + level) / 2])
+    return value - float(null.mean()), value - float(q_hi), value - float(q_lo)
 
 
 def mmd2_unbiased(x: np.ndarray, y: np.ndarray) -> float:

@@ -7,10 +7,11 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 from evalkit.config import Key
-from evalkit.metrics import METRICS
+from evalkit.metrics import DEFAULT_METRICS, METRICS
 
 KEYS: dict[str, Key] = {
-    "metrics": Key(list, list(METRICS), help=f"which metrics to compute, any of {', '.join(METRICS)}"),
+    "metrics": Key(list, list(DEFAULT_METRICS), help=f"which metrics to compute, any of {', '.join(METRICS)} "
+                                                         "(default: all but fid_inf)"),
     "layouts": Key(int, None, minimum=1, help="layouts per source (a seeded subset; default all; ATISS uses 1,000)"),
     "image_layouts": Key(int, None, minimum=4, help="layouts per source for FID and KID (of `layouts`; default all)"),
     "sca_layouts": Key(int, None, minimum=4, help="layouts per source for scene classification (of `layouts`)"),
@@ -31,7 +32,7 @@ KEYS: dict[str, Key] = {
 
 @dataclass(frozen=True)
 class MetricsOptions:
-    metrics: tuple[str, ...] = METRICS
+    metrics: tuple[str, ...] = DEFAULT_METRICS
     layouts: int | None = None
     image_layouts: int | None = None
     sca_layouts: int | None = None

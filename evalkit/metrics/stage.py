@@ -11,14 +11,18 @@ Intervals (``ci_low``, ``ci_high``):
 
 - navigability, access_reachable, opening_clearance, out_of_bounds: the mean over layouts with
   its 80 % normal interval; n layouts with a value (NaN ones, e.g. no door, left out);
-- fid: an 80 % bootstrap interval over floor plans centred on the value; fid_inf (FID∞, FID with
-  its 1/n bias extrapolated away): value ± z·sd over half-samples of the floor plans; ckl: the
-  percentile bootstrap 80 % interval over floor plans; kid: mean ± one standard deviation over subsets;
+- fid: an 80 % bootstrap interval over floor plans centred on the value; fid_excess (FID minus the
+  FID of random splits of the pooled images, the same-distribution FID at these sizes): the 80 %
+  range of that permutation null laid around the value, which holds 0 four times in five when
+  both sides come from one distribution; fid_inf (on request; FID with its 1/n bias extrapolated
+  away): value ± z·sd over half-samples of the floor plans; ckl: the percentile bootstrap 80 %
+  interval over floor plans; kid: mean ± one standard deviation over subsets;
 - sca: mean balanced test accuracy over the folds with its 80 % t interval;
-- the ground truth's own fid, fid_inf and kid rows compare it with **the ground truth resampled**:
-  as many layouts of the data set's training split (another sample of the same distribution,
-  seeded), the values two samples of real rooms reach at that n (0 within its interval for
-  fid_inf and kid; plain FID stays well above 0 at small n). Without a training split they compare
+- the ground truth's own fid, fid_excess, fid_inf and kid rows compare it with **the ground truth
+  resampled**: as many layouts of the data set's training split (another sample of the same
+  distribution, seeded), the values two samples of real rooms reach at that n (0 within its
+  interval for fid_excess and kid; plain FID stays well above 0 at small n, and so does FID∞ until
+  n is large). Without a training split they compare
   one half of the ground truth's floor plans with the other (20 random halvings: their mean and
   10th–90th percentiles), as its ckl row always does; the ground truth has no sca row.
 - sca's real class is the ground truth and, as ATISS's protocol has it, the data set's training
@@ -34,6 +38,7 @@ import argparse
 import hashlib
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -308,7 +313,7 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
 
     images = Images(run, opts.image_size)
     t0 = time.perf_counter()
-    if want & {"fid", "fid_inf", "kid"}:
+    if want & {"fid", "fid_excess", "fid_inf", "kid"}:
         rows.extend(_fid_kid(run, layouts, images, opts, inception, want, progress))
     times["fid/kid"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -368,6 +373,10 @@ def _fid_kid(run, layouts, images: Images, opts: MetricsOptions, inception, want
             value, lo, hi = distribution.fid_interval(x, gt, xg, gt_groups, replicates=opts.bootstrap, rng=rng) \
                 if small >= 2 else (math.nan,) * 3  # fmt: skip
             rows.append(_row(s, "fid", value, lo, hi, len(x)))
+        if "fid_excess" in want:
+            value, lo, hi = distribution.fid_excess(x, gt, permutations=opts.bootstrap, rng=rng) \
+                if small >= 2 else (math.nan,) * 3  # fmt: skip
+            rows.append(_row(s, "fid_excess", value, lo, hi, len(x)))
         if "fid_inf" in want:
             value, lo, hi = distribution.fid_infinity_interval(x, gt, xg, gt_groups, replicates=HALVINGS, rng=rng) \
                 if small >= 4 else (math.nan,) * 3  # fmt: skip
@@ -380,13 +389,15 @@ def _fid_kid(run, layouts, images: Images, opts: MetricsOptions, inception, want
 
 
 def _halved_rows(x: np.ndarray, groups: list[str], want, rng: np.random.Generator) -> list[dict]:
-    """The ground truth's fid, fid_inf and kid rows from halves of its floor plans."""
-    vals: dict[str, list[float]] = {"fid": [], "fid_inf": [], "kid": []}
+    """The ground truth's fid, fid_excess, fid_inf and kid rows from halves of its floor plans."""
+    vals: dict[str, list[float]] = {"fid": [], "fid_excess": [], "fid_inf": [], "kid": []}
     for _ in range(HALVINGS):
         a, b = _halves(groups, rng)
         if min(len(a), len(b)) >= 2:
             vals["fid"].append(distribution.fid(x[a], x[b]))
-        if min(len(a), len(b)) >= 4:
+            if "fid_excess" in want:
+                vals["fid_excess"].append(distribution.fid_excess(x[a], x[b], permutations=50, rng=rng)[0])
+        if min(len(a), len(b)) >= 4 and "fid_inf" in want:
             vals["fid_inf"].append(distribution.fid_infinity(x[a], x[b], rng=rng))
         if min(len(a), len(b)) >= 4:
             vals["kid"].append(distribution.mmd2_unbiased(x[a], x[b]))
@@ -401,7 +412,9 @@ def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[d
             for s, lays in layouts.items() if s != GROUND_TRUTH}  # fmt: skip
     most = max((len(v) for v in subs.values()), default=0)
     extra = training_layouts(run, most - len(gt_by_fp), opts.seed)
-    rows = []
+    rows: list[dict] = []
+    jobs = _Classifiers(opts, len(subs))  # classifiers to train, each started once its images are drawn
+    results: dict[str, dict | None] = {}
     for s, sub in subs.items():
         if len({_floor_plan(x) for x in sub}) < opts.sca_folds:  # fewer floor plans than folds: no split
             rows.append(_row(s, "sca", math.nan, math.nan, math.nan, len(sub)))
@@ -430,20 +443,78 @@ def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[d
             if data.get("key") == key:
                 result = data
         if result is None:
-            t0 = time.perf_counter()
-            r = sca.scene_classification_accuracy(topdown.colorize(index), [_floor_plan(x) for x in sub],
-                                                  topdown.colorize(real_index), [_floor_plan(x) for x in real],
-                                                  folds=opts.sca_folds, epochs=opts.sca_epochs,
-                                                  image_size=opts.sca_image_size, seed=opts.seed)  # fmt: skip
-            result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n,
-                      "real": len(real)}  # fmt: skip
-            with atomic_write(saved) as fh:
-                json.dump(result, fh, indent=2)
-            if progress:
-                print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds ({r.n} generated, {len(real)} real "
-                      f"images) in {time.perf_counter() - t0:.1f} s", flush=True)  # fmt: skip
+            jobs.submit((s, key, saved, len(real)), (topdown.colorize(index), [_floor_plan(x) for x in sub],
+                                                     topdown.colorize(real_index), [_floor_plan(x) for x in real]))
+        results[s] = result
+    for s, key, saved, n_real, r, seconds in jobs.results():
+        result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n,
+                  "real": n_real}  # fmt: skip
+        with atomic_write(saved) as fh:
+            json.dump(result, fh, indent=2)
+        results[s] = result
+        if progress:
+            print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds ({r.n} generated, {n_real} real "
+                  f"images) in {seconds:.1f} s", flush=True)  # fmt: skip
+    for s, result in results.items():
+        if result is None:  # too few floor plans: its NaN row is in already
+            continue
         rows.append(_row(s, "sca", result["accuracy"], result["low"], result["high"], result["n"]))
-    return rows
+    order = {s: i for i, s in enumerate(subs)}
+    return sorted(rows, key=lambda r: order[r["source"]])
+
+
+def _one_classifier(args: tuple, opts: MetricsOptions):
+    from evalkit.metrics import sca
+
+    t0 = time.perf_counter()
+    r = sca.scene_classification_accuracy(*args, folds=opts.sca_folds, epochs=opts.sca_epochs,
+                                          image_size=opts.sca_image_size, seed=opts.seed)  # fmt: skip
+    return r, time.perf_counter() - t0
+
+
+class _Classifiers:
+    """The sources' classifiers, trained as they are handed in: ``submit`` them, then ``results``
+    gives ``(source, key, saved, n_real, result, seconds)`` for each, in the order handed in.
+
+    Each trains on one thread (the same sums in the same order on every machine), so on the CPU
+    two of them train at once, one per core, in spawned processes, starting while the next
+    source's images are drawn; the results are those of one after another. On the GPU, or on one
+    core, they train here in turn."""
+
+    def __init__(self, opts: MetricsOptions, most: int):
+        from evalkit.metrics import sca
+
+        self.opts = opts
+        self.workers = min(os.cpu_count() or 1, 2, most) if sca.device().type == "cpu" else 1
+        self.pool = None
+        self.items: list[tuple] = []  # (head, future or args)
+
+    def submit(self, head: tuple, args: tuple) -> None:
+        if self.workers > 1:
+            if self.pool is None:
+                import multiprocessing
+                from concurrent.futures import ProcessPoolExecutor
+
+                self.pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+            self.items.append((head, self.pool.submit(_one_classifier, args, self.opts)))
+        else:
+            self.items.append((head, args))
+
+    def results(self):
+        try:
+            for head, job in self.items:
+                yield (*head, *(job.result() if self.pool is not None else _one_classifier(job, self.opts)))
+        finally:
+            if self.pool is not None:
+                self.pool.shutdown(cancel_futures=True)
+
+
+def _train_classifiers(todo: list, opts: MetricsOptions):
+    """Train ``todo``'s classifiers (``(source, key, saved, n_real, inputs)``): see :class:`_Classifiers`."""
+    jobs = _Classifiers(opts, len(todo))
+    for t in todo:
+        jobs.submit(t[:4], t[4])
+    yield from jobs.results()
 
 
 def format_table(table: pd.DataFrame) -> str:

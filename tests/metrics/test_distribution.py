@@ -97,3 +97,32 @@ def test_fid_interval_without_shared_floor_plans_draws_each_side_alone(feats):
                                               [f"b{i}" for i in range(40)], replicates=30,
                                               rng=np.random.default_rng(0))  # fmt: skip
     assert lo < value < hi
+
+
+def test_fid_excess_holds_zero_as_often_as_its_interval_says_where_plain_fid_is_far_from_it():
+    # two samples of one distribution, far fewer than the dimensions (as in a demo): plain FID sits
+    # well above 0, its excess over the permutation null is 0 within its 80 % range about 80 % of the time
+    rng = np.random.default_rng(11)
+    d, held, plain = 64, 0, []
+    trials = 60
+    for _ in range(trials):
+        x, y = rng.normal(size=(16, d)), rng.normal(size=(24, d))
+        value, lo, hi = distribution.fid_excess(x, y, permutations=100, rng=rng)
+        assert lo <= value <= hi
+        held += lo <= 0 <= hi
+        plain.append(distribution.fid(x, y))
+    assert 0.65 <= held / trials <= 0.93
+    assert min(plain) > 20  # the bias of plain FID at these sizes
+
+
+def test_fid_excess_finds_a_shift_and_grows_with_it():
+    rng = np.random.default_rng(12)
+    x, y = rng.normal(size=(24, 32)), rng.normal(size=(24, 32))
+    values = []
+    for shift in (0.5, 1.0, 2.0):
+        value, lo, hi = distribution.fid_excess(x, y + shift, permutations=100, rng=np.random.default_rng(0))
+        assert lo > 0
+        values.append(value)
+    assert values[0] < values[1] < values[2]
+    null = distribution.fid_null(x, y, permutations=50, rng=np.random.default_rng(0))
+    assert null.shape == (50,) and (null > 0).all()

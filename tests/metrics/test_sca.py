@@ -58,3 +58,19 @@ def test_the_gpu_is_chosen_where_present_and_the_data_goes_to_the_chosen_device(
     sca.scene_classification_accuracy(images(20, 40, rng), groups, images(20, 0, rng), groups, folds=5, epochs=1,
                                       image_size=16, seed=0)  # fmt: skip
     assert seen == [(torch.device("cpu"), torch.device("cpu"))]
+
+
+def test_classifiers_trained_two_at_a_time_give_what_one_after_another_gives(monkeypatch):
+    # the metrics stage trains the sources' classifiers in two spawned processes on the CPU
+    from evalkit.metrics import stage
+    from evalkit.metrics.options import MetricsOptions
+
+    rng = np.random.default_rng(2)
+    groups = [f"fp{i // 2}" for i in range(20)]
+    real = images(20, 0, rng)
+    todo = [(f"s{k}", f"key{k}", None, 20, (images(20, 30 * k, rng), groups, real, groups)) for k in range(3)]
+    opts = MetricsOptions(sca_epochs=2, sca_image_size=16)
+    together = {t[0]: t[4].folds for t in stage._train_classifiers(todo, opts)}
+    monkeypatch.setattr("os.cpu_count", lambda: 1)  # one core: one after another, here
+    alone = {t[0]: t[4].folds for t in stage._train_classifiers(todo, opts)}
+    assert together == alone and list(together) == ["s0", "s1", "s2"]

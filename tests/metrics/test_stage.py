@@ -13,7 +13,7 @@ import torch
 from evalkit.cli import main
 from evalkit.datasets import synthetic
 from evalkit.layout import write_layouts
-from evalkit.metrics import METRICS
+from evalkit.metrics import DEFAULT_METRICS
 from evalkit.run import RunFolder, layout_id
 
 
@@ -63,7 +63,7 @@ def test_every_metric_for_every_source_with_intervals_and_a_resume(tmp_path, net
     assert main(["metrics", str(run.root)]) == 0
     table = pd.read_csv(run.root / "metrics.csv")
     assert list(table.columns) == ["source", "metric", "value", "ci_low", "ci_high", "n"]
-    for metric in METRICS:
+    for metric in DEFAULT_METRICS:
         sources = set(table.loc[table["metric"] == metric, "source"])
         assert sources == ({"other"} if metric == "sca" else {"ground-truth", "other"}), metric
     for r in table.itertuples():
