@@ -1,7 +1,8 @@
 """The paper's scale on synthetic rooms, end to end: ``evalkit pipeline`` from a clean run folder
 with 289 floor plans x 20 variations, the four variants of our generator + the unchecked one +
 retrieval + random, 50 study sets rendered at 256² and 512², the simulated study, its analysis and
-the report. Prints each stage's time and the total.
+the report (the metrics stage is left out: at this scale it is the Inception network's hour, timed
+on its own by benchmarks/metrics.py). Prints each stage's time and the total.
 
     .venv/bin/python benchmarks/paper_scale.py [--checkout DIR ...] [--rounds 1] [--rooms 289] ...
 
@@ -88,6 +89,7 @@ repetitions = 3
 [pipeline]
 render = true
 study = "simulate"
+metrics = false            # the paper's scale as issue 16 defines it; benchmarks/metrics.py times the metrics
 """
 
 STAGE = re.compile(r"^\[\d+/\d+\] (.+): done in ([0-9.]+) s$")

@@ -24,6 +24,7 @@ its wall where the floor is.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -86,26 +87,53 @@ def _room_side(batch: LayoutBatch) -> torch.Tensor:
     return torch.where(inside, 1.0, -1.0).to(b.dtype)
 
 
+def _subset(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The objects of ``mask`` (B, N) first in each row, in their order: indices (B, K) and which
+    of them are real (B, K), K the most any row has (at least 1)."""
+    k = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
+    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :k]
+    return order, mask.gather(1, order)
+
+
+def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """Rows ``idx`` (B, K) of ``x`` (B, N, ...)."""
+    return x.gather(1, idx.reshape(*idx.shape, *([1] * (x.dim() - 2))).expand(*idx.shape, *x.shape[2:]))
+
+
 def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityConfig()) -> dict[str, torch.Tensor]:
-    """The plausibility columns (:data:`COLUMNS`) for every layout of a batch, each (B,)."""
+    """The plausibility columns (:data:`COLUMNS`) for every layout of a batch, each (B,).
+
+    Each part looks only at the objects it is about (what a person walks into, the doors and
+    windows), gathered to the front: a room's grid is met by a few objects, not all of them."""
     B, N = batch.mask.shape
     dt = batch.boxes.dtype
     pts, real, H, W = _grid(batch, cfg.cell)
     floor = geometry.points_in_polygon(pts, batch.vertices) & real  # (B, P)
     boxes = batch.boxes
-    lx, ly = _local(pts, boxes)  # (B, P, N)
-    hw, hd = boxes[:, None, :, 2] / 2, boxes[:, None, :, 3] / 2
+    cat = batch.category
+
+    # furniture a person walks into: footprints, and footprints grown by a person's radius
+    oi, ov = _subset(obstacle_mask(batch))
+    ob = _take(boxes, oi)  # (B, Ko, 5)
+    lx, ly = _local(pts, ob)  # (B, P, Ko)
+    hw, hd = ob[:, None, :, 2] / 2, ob[:, None, :, 3] / 2
     ex, ey = (lx.abs() - hw).clamp_min(0), (ly.abs() - hd).clamp_min(0)
-    obst = obstacle_mask(batch)[:, None, :]  # (B, 1, N)
+    obst = ov[:, None, :]
     covered = ((lx.abs() <= hw) & (ly.abs() <= hd) & obst).any(-1) & floor  # (B, P) footprints
     blocked = ((ex * ex + ey * ey <= cfg.person_radius**2) & obst).any(-1)
     free = floor & ~blocked
+    del lx, ly, ex, ey
 
-    # thresholds of the doors, on the room side
-    cat = batch.category
-    door = (cat == CATEGORY_ID["door"]) & batch.mask
-    window = (cat == CATEGORY_ID["window"]) & batch.mask
-    side = _room_side(batch)[:, None, :]  # (B, 1, N)
+    # doors and windows, on the room side of their walls
+    door_all = (cat == CATEGORY_ID["door"]) & batch.mask
+    window_all = (cat == CATEGORY_ID["window"]) & batch.mask
+    di, dv = _subset(door_all | window_all)
+    door = _take(door_all, di) & dv  # (B, Kd)
+    window = _take(window_all, di) & dv
+    opb = _take(boxes, di)
+    side = _take(_room_side(batch), di)[:, None, :]  # (B, 1, Kd)
+    lx, ly = _local(pts, opb)  # (B, P, Kd)
+    hw, hd = opb[:, None, :, 2] / 2, opb[:, None, :, 3] / 2
     inward = ly * side  # distance into the room from each opening's centre line
     reach = hd + cfg.person_radius + 2 * cfg.cell
     threshold = (lx.abs() <= hw) & (inward >= -hd) & (inward <= reach) & door[:, None, :]
@@ -121,36 +149,39 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     seed_labels = seed_labels[seed_labels > 0]
     reachable = torch.isin(labels, seed_labels) & free
     n_free = free.sum(1).to(dt)
-    has_door = door.any(1)
+    has_door = door_all.any(1)
     nav = reachable.sum(1).to(dt) / n_free.clamp_min(1)
     nav = torch.where(has_door & (n_free > 0), nav, torch.full_like(nav, float("nan")))
     nav = torch.where(has_door & (n_free == 0), torch.zeros_like(nav), nav)
 
-    # access sides: a reachable cell inside any of an object's interaction regions
-    regions, rmask, kind = ergonomics.interaction_regions(batch)
-    needs = rmask & (kind != ergonomics.REGION_OPENING)[..., None] & obst[:, 0, :, None]  # (B, N, 2)
-    flat = regions.reshape(B, N * 2, 5)
-    rx, ry = _local(pts, flat)
-    in_region = (rx.abs() <= flat[:, None, :, 2] / 2) & (ry.abs() <= flat[:, None, :, 3] / 2)  # (B, P, 2N)
-    hit = (in_region & reachable[..., None]).any(1).reshape(B, N, 2)
-    ok = (hit & needs).any(-1) | ~needs.any(-1)
-    access = torch.where(has_door, ok.all(-1).to(dt), torch.full((B,), float("nan"), dtype=dt, device=ok.device))
-
     # door swings and the floor in front of windows
-    w = boxes[:, None, :, 2]
+    w = opb[:, None, :, 2]
     into = inward - hd  # distance past the wall face into the room
     swing = (into >= 0) & (((lx >= -w / 2) & ((lx + w / 2) ** 2 + into**2 <= w**2))
                            | ((lx <= w / 2) & ((lx - w / 2) ** 2 + into**2 <= w**2)))  # fmt: skip
     front = (into >= 0) & (into <= cfg.window_depth) & (lx.abs() <= hw)
-    zone = torch.where(door[:, None, :], swing, front & window[:, None, :]) & floor[..., None]  # (B, P, N)
+    zone = torch.where(door[:, None, :], swing, front & window[:, None, :]) & floor[..., None]  # (B, P, Kd)
+    del lx, ly, inward, swing, front
     area = zone.sum(1).to(dt)
-    share = (zone & covered[..., None]).sum(1).to(dt) / area.clamp_min(1)  # (B, N)
+    share = (zone & covered[..., None]).sum(1).to(dt) / area.clamp_min(1)  # (B, Kd)
     opening = (door | window) & (area > 0)
 
     def mean_over(mask: torch.Tensor) -> torch.Tensor:
         n = mask.sum(1).to(dt)
         m = (share * mask).sum(1) / n.clamp_min(1)
         return torch.where(n > 0, m, torch.full_like(m, float("nan")))
+
+    # access sides: a reachable cell inside any of an object's interaction regions
+    regions, rmask, kind = ergonomics.interaction_regions(batch)
+    regions, rmask, kind = _take(regions, oi), _take(rmask, oi), _take(kind, oi)  # (B, Ko, 2, 5), (B, Ko, 2), (B, Ko)
+    Ko = oi.shape[1]
+    needs = rmask & (kind != ergonomics.REGION_OPENING)[..., None] & ov[..., None]  # (B, Ko, 2)
+    flat = regions.reshape(B, Ko * 2, 5)
+    rx, ry = _local(pts, flat)
+    in_region = (rx.abs() <= flat[:, None, :, 2] / 2) & (ry.abs() <= flat[:, None, :, 3] / 2)  # (B, P, 2Ko)
+    hit = (in_region & reachable[..., None]).any(1).reshape(B, Ko, 2)
+    ok = (hit & needs).any(-1) | ~needs.any(-1)
+    access = torch.where(has_door, ok.all(-1).to(dt), torch.full((B,), float("nan"), dtype=dt, device=ok.device))
 
     # out of bounds: exact areas
     furn = batch.mask & ~role_table("opening", cat.device)[cat]
@@ -166,10 +197,18 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
 def evaluate(layouts: Sequence[Layout], cfg: PlausibilityConfig = PlausibilityConfig(), *,
              batch_size: int = 16, device: str | torch.device | None = None) -> dict[str, np.ndarray]:  # fmt: skip
     """The plausibility columns for layouts, in order: ``{column: (len(layouts),) float}``."""
+    # batches of rooms of about one size: a batch's grids are padded to its largest
+    order = sorted(range(len(layouts)), key=lambda i: _cells(layouts[i], cfg.cell))
     out: dict[str, list[np.ndarray]] = {c: [] for c in COLUMNS}
     with torch.no_grad():
         for i in range(0, len(layouts), batch_size):
-            batch = to_batch(layouts[i : i + batch_size], device=device)
+            batch = to_batch([layouts[j] for j in order[i : i + batch_size]], device=device)
             for c, v in evaluate_batch(batch, cfg).items():
                 out[c].append(v.cpu().numpy().astype(float))
-    return {c: np.concatenate(v) if v else np.zeros(0) for c, v in out.items()}
+    back = np.argsort(np.asarray(order, dtype=np.int64), kind="stable")
+    return {c: np.concatenate(v)[back] if v else np.zeros(0) for c, v in out.items()}
+
+
+def _cells(lay: Layout, cell: float) -> int:
+    xmin, ymin, xmax, ymax = lay.floor_plan.bounds
+    return math.ceil((xmax - xmin) / cell) * math.ceil((ymax - ymin) / cell)
