@@ -69,10 +69,11 @@ class DecodeOptions:
     ``max_restarts``: restarts before a layout keeps the objects accepted so far and stops;
     ``restart``: what a restart knows of the attempts before it — ``avoid``: each attempt that
     ended leaves its dead end behind (the last object it had accepted, at its place), and the
-    layout's later attempts do not draw that category after the same tokens again; an attempt that
-    ended before placing anything (no first object fits where arg-max puts it: a bed across an
-    L-shaped room's notch) has no dead end to leave, so the layout's later attempts draw their
-    furniture's attributes from the model's distribution (nucleus, ``top_p``) instead; ``repeat``:
+    layout's later attempts do not draw that category after the same tokens again — except where
+    that would be the first object: an attempt that placed at most one object (no first object
+    fits where arg-max puts it, a bed across an L-shaped room's notch; or nothing fits beside it)
+    bans nothing, and the layout's later attempts draw their furniture's attributes from the
+    model's distribution (nucleus, ``top_p``) instead, so a bedroom keeps its bed, elsewhere; ``repeat``:
     nothing (with arg-max attributes a restart then often walks into the same dead end: the first
     objects' places are functions of their categories);
     ``share_prefixes``: compute what variations of one floor plan share once (no layout changes;
@@ -1082,9 +1083,11 @@ def _end_attempts(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, options
             slots.gave_up[s_] = True
             continue
         if options.restart == "avoid":
-            book.dead_end(slots, s_, p)
-            if p == int(slots.prefix_len[s_]) and options.attributes == "argmax":  # nothing placed
+            if options.attributes == "argmax" and p - tk.ROW <= int(slots.prefix_len[s_]):
+                # back at the first object: the layout's attempts draw attributes from now on
                 book.sampled.add((int(slots.group[s_]), int(slots.job_key[s_])))
+            else:
+                book.dead_end(slots, s_, p)
         book.restarted(slots, j, a, int(slots.rejected[s_]))
         if int(slots.job[s_]) == FREE:  # the layout was made by a later attempt that had finished
             continue

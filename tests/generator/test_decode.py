@@ -186,9 +186,9 @@ def naive(model, bounds, job, opt):
         if fails > opt.max_attempts:  # the attempt ends: give up after the last one, else start the next
             if restarts == opt.max_restarts:
                 return seq[:start] + [tk.STOP], rejected, restarts
-            if opt.restart == "avoid" and start - 6 >= P:  # the last object it placed led nowhere
+            if opt.restart == "avoid" and start - 6 > P:  # the last object it placed led nowhere
                 dead.setdefault(tuple(seq[: start - 6]), set()).add(seq[start - 6])
-            if opt.restart == "avoid" and start == P:  # it placed nothing: no dead end to leave
+            elif opt.restart == "avoid":  # it placed one object or none: draw attributes from now on
                 sampled = True
             restarts += 1
             fails = 0
