@@ -72,8 +72,9 @@ class DecodeOptions:
     layout's later attempts do not draw that category after the same tokens again — except where
     that would be the first object: an attempt that placed at most one object (no first object
     fits where arg-max puts it, a bed across an L-shaped room's notch; or nothing fits beside it)
-    bans nothing, and the layout's later attempts draw their furniture's attributes from the
-    model's distribution (nucleus, ``top_p``) instead, so a bedroom keeps its bed, elsewhere; ``repeat``:
+    bans nothing, and the layout's later attempts draw their first object's attributes from the
+    model's distribution (nucleus, ``top_p``) instead, so a bedroom keeps its bed, elsewhere (the
+    objects after it keep arg-max attributes); ``repeat``:
     nothing (with arg-max attributes a restart then often walks into the same dead end: the first
     objects' places are functions of their categories);
     ``share_prefixes``: compute what variations of one floor plan share once (no layout changes;
@@ -140,7 +141,7 @@ class DecodeStats:
     shared_prefixes: int = 0  # slots that started from a copy of their floor plan's decoded prefix
     shared_rows: int = 0  # objects copied from another variation or attempt instead of decoded
     dead_ends: int = 0  # objects a restarted attempt left as dead ends for the attempts after it
-    sampled_attempts: int = 0  # attempts that drew their furniture's attributes (one before placed nothing)
+    first_drawn: int = 0  # attempts that drew their first object's attributes (one before backed up to it)
     compactions: list[int] = field(default_factory=list)
     busy: list[int] = field(default_factory=list)  # slots in use at each step
 
@@ -261,9 +262,9 @@ class _Slots:
         self.n_fixed_furniture = torch.zeros(n, dtype=torch.long)
         self.failed = torch.zeros(n, V, dtype=torch.bool)  # categories known to fail at the current object
         self.dead = torch.zeros(n, V, dtype=torch.bool)  # categories an earlier attempt found a dead end at
-        # the attempt draws its furniture's attributes (an earlier one could not place a first object):
-        # its objects are no functions of their categories, so the memo and the shared rows skip it
-        self.sampled = torch.zeros(n, dtype=torch.bool)
+        # the attempt draws its first object's attributes (an earlier one backed up to it): that object
+        # is no function of its category, so the memo, the shared rows and speculation skip its place
+        self.draw_first = torch.zeros(n, dtype=torch.bool)
         self.group = torch.zeros(n, dtype=torch.long)  # jobs of one group decode the same sequences alike
         self.vertices = torch.zeros(n, v_max, 2)
         self.centre = torch.zeros(n, 2, dtype=torch.float64)
@@ -471,7 +472,9 @@ def _advance(slots: _Slots, cache: KVCache, a: torch.Tensor, q: torch.Tensor, lg
     is_cat = (q % tk.ROW == 0) & ~forced
     row_cat = slots.seq[a, (q // tk.ROW) * tk.ROW]
     furn_attr = ~forced & ~is_cat & _FURNITURE[row_cat]
-    use_argmax = furn_attr & ~slots.sampled[a] if options.attributes == "argmax" else torch.zeros_like(furn_attr)
+    first_row = (q // tk.ROW) * tk.ROW == slots.prefix_len[a]
+    use_argmax = furn_attr & ~(slots.draw_first[a] & first_row) if options.attributes == "argmax" \
+        else torch.zeros_like(furn_attr)  # fmt: skip
     need_draw = ~forced & ~use_argmax
     allowed = torch.where(is_cat.unsqueeze(1), _categories_allowed(slots, a), values_ok)
     tok = torch.where(forced, slots.prefix[a, q.clamp(max=tk.SEQ_LEN)], torch.zeros_like(q))
@@ -564,7 +567,7 @@ class _Shared:
                 self.prefixes[g] = (cache.k[:, s_, :, :p].clone(), cache.v[:, s_, :, :p].clone(), lg[n].clone())
         if not self.rows_on:
             return
-        ended = (q % tk.ROW == 0) & (q - tk.ROW >= P) & (slots.job[a] >= 0) & ~slots.sampled[a]
+        ended = (q % tk.ROW == 0) & (q - tk.ROW >= P) & (slots.job[a] >= 0) & ~(slots.draw_first[a] & (q - tk.ROW == P))
         ended &= _FURNITURE[slots.seq[a, (q - tk.ROW).clamp_min(0)]]
         for n in ended.nonzero().squeeze(-1).tolist():
             s_, g, p = int(a[n]), int(slots.group[a[n]]), int(q[n])
@@ -583,7 +586,8 @@ class _Shared:
         if not self.rows_on or not self.rows:
             return _NONE
         c = slots.seq[a, q]
-        cand = (q % tk.ROW == 0) & (slots.length[a] == q + 1) & (slots.job[a] >= 0) & _FURNITURE[c] & ~slots.sampled[a]
+        cand = (q % tk.ROW == 0) & (slots.length[a] == q + 1) & (slots.job[a] >= 0) & _FURNITURE[c]
+        cand &= ~(slots.draw_first[a] & (q == slots.prefix_len[a]))  # a drawn first object is nobody's
         cand &= q + tk.ROW < tk.SEQ_LEN
         hit, found = [], []
         for n in cand.nonzero().squeeze(-1).tolist():
@@ -661,7 +665,7 @@ def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int],
         slots.gave_up[s] = False
         slots.failed[s] = False
         slots.dead[s] = False
-        slots.sampled[s] = False
+        slots.draw_first[s] = False
         slots.group[s] = group
         if job.fixed_boxes is not None and len(job.fixed_boxes):
             k = len(job.fixed_boxes)
@@ -730,7 +734,7 @@ class _Book:
         self.chains: dict[int, _Chain] = {}  # parent slot -> its speculative retries
         # (group, layout key) -> {tokens before a place: categories a restarted attempt found a dead end at}
         self.dead: dict[tuple[int, int], dict[bytes, torch.Tensor]] = {}
-        self.sampled: set[tuple[int, int]] = set()  # (group, layout key) of layouts whose attempts draw attributes
+        self.draw_first: set[tuple[int, int]] = set()  # (group, layout key): attempts draw the first object
 
     def restarted(self, slots: _Slots, job: int, attempt: int, rejected: int) -> None:
         self.restarts.setdefault(job, {})[attempt] = rejected
@@ -761,8 +765,8 @@ class _Book:
         out = torch.zeros(len(idx), tk.VOCAB_SIZE, dtype=torch.bool)
         if self.memo:
             for n, (s_, p) in enumerate(zip(idx.tolist(), place.tolist(), strict=True)):
-                if slots.sampled[s_]:  # its objects are draws: what failed before may pass now
-                    continue
+                if slots.draw_first[s_] and p == int(slots.prefix_len[s_]):  # a drawn first object
+                    continue  # may pass where the arg-max one failed
                 got = self.known.get((int(slots.group[s_]), slots.seq[s_, :p].numpy().tobytes()))
                 if got is not None:
                     out[n] = got
@@ -795,7 +799,7 @@ class _Book:
         """Keep the slots' failures at ``place`` for every later visit of the same place."""
         if self.memo:
             for s_, p in zip(idx.tolist(), place.tolist(), strict=True):
-                if slots.sampled[s_]:
+                if slots.draw_first[s_] and p == int(slots.prefix_len[s_]):
                     continue
                 self.known[(int(slots.group[s_]), slots.seq[s_, :p].numpy().tobytes())] = slots.failed[s_].clone()
 
@@ -810,9 +814,9 @@ class _Book:
 def _new_attempt(slots: _Slots, idx: torch.Tensor, attempt: torch.Tensor, book: _Book) -> None:
     """Reset the slots ``idx`` to the start of the given attempts (right after the prefix)."""
     slots.attempt[idx] = attempt
-    slots.sampled[idx] = torch.tensor([(int(slots.group[s_]), int(slots.job_key[s_])) in book.sampled
-                                       for s_ in idx.tolist()], dtype=torch.bool)  # fmt: skip
-    book.stats.sampled_attempts += int(slots.sampled[idx].sum())
+    slots.draw_first[idx] = torch.tensor([(int(slots.group[s_]), int(slots.job_key[s_])) in book.draw_first
+                                          for s_ in idx.tolist()], dtype=torch.bool)  # fmt: skip
+    book.stats.first_drawn += int(slots.draw_first[idx].sum())
     slots.keys[idx.numpy()] = attempt_keys(slots.job_key[idx.numpy()], attempt.numpy())
     slots.draws[idx.numpy()] = 0
     slots.rejected[idx] = 0
@@ -882,7 +886,7 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
         if not failed_:
             slots.job[forks] = FREE
             continue
-        failures, winner, end = 1, None, chain.items[-1][3]  # (sampled slots never speculate)
+        failures, winner, end = 1, None, chain.items[-1][3]  # (never at a drawn first object)
         slots.failed[s_, c_] = True
         for kind, f, c, after in chain.items:
             if kind == "cand" and passed[f]:
@@ -917,7 +921,7 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
     normal = fails & ~fork & ~chained
     bad = idx[normal]
     if len(bad):
-        known = normal & ~slots.sampled[idx]  # a drawn object that failed says nothing of its category
+        known = normal & ~(slots.draw_first[idx] & (start == slots.prefix_len[idx]))  # a drawn one says nothing
         slots.failed[idx[known], cat[known]] = True
         retry.extend(_after_failure(slots, bad, start[normal], options, stats, book))
     if may_fork and options.attributes == "argmax" and retry:
@@ -967,7 +971,8 @@ def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], opti
     """Give slots that are retrying an object forks for the candidates their streams would draw
     next if the current one fails (drawn now, from the same counters, in the same order)."""
     free = (slots.job == FREE).nonzero().squeeze(-1).tolist()
-    retry = [(s_, p) for s_, p in retry if slots.fixed[s_] and int(slots.job[s_]) >= 0 and not slots.sampled[s_]]
+    retry = [(s_, p) for s_, p in retry if slots.fixed[s_] and int(slots.job[s_]) >= 0
+             and not (slots.draw_first[s_] and p == int(slots.prefix_len[s_]))]  # a drawn first object draws more
     if not free or not retry:
         return
     _, _, cat_fixed = _allowed_tables()
@@ -1084,8 +1089,8 @@ def _end_attempts(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, options
             continue
         if options.restart == "avoid":
             if options.attributes == "argmax" and p - tk.ROW <= int(slots.prefix_len[s_]):
-                # back at the first object: the layout's attempts draw attributes from now on
-                book.sampled.add((int(slots.group[s_]), int(slots.job_key[s_])))
+                # back at the first object: the layout's later attempts draw its attributes (move it)
+                book.draw_first.add((int(slots.group[s_]), int(slots.job_key[s_])))
             else:
                 book.dead_end(slots, s_, p)
         book.restarted(slots, j, a, int(slots.rejected[s_]))

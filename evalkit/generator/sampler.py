@@ -11,8 +11,11 @@ room) is rolled back and its category drawn again from the same nucleus; after `
 failures of one object the layout restarts (shared/FORMATS.md §1). A restart does not walk into the
 dead end of the attempt before it (``restart = "avoid"``): the last object that attempt had placed
 is not drawn again after the same tokens (with arg-max attributes the first objects' places are
-functions of their categories, so a plain restart would mostly repeat them); ``"repeat"`` restarts
-knowing nothing, as evalkit did before.
+functions of their categories, so a plain restart would mostly repeat them). The first object is
+never banned: once an attempt ends having placed at most one object (a bed that fits nowhere arg-max
+puts it, as across an L-shaped room's notch), the layout's later attempts draw their furniture's
+attributes instead, so the bed goes elsewhere. ``"repeat"`` restarts knowing nothing, as evalkit
+did before.
 """
 
 from __future__ import annotations
@@ -48,8 +51,8 @@ class LayoutEnhancerSampler:
     mass for categories (and room/door/window attributes when generated); ``attributes``:
     ``argmax`` (default) or ``nucleus`` for the furniture's attributes; ``intersection_check``,
     ``max_attempts`` (failures of one object before the layout restarts), ``max_restarts``,
-    ``restart`` (``avoid``: a restart does not redraw the dead end of the attempt before it;
-    ``repeat``);
+    ``restart`` (``avoid``: a restart does not redraw the dead end of the attempt before it, and
+    moves a first object that led nowhere; ``repeat``);
     ``batch_size``: layouts decoded side by side; ``name``: the source name in layout ids
     (default ``layoutenhancer-<variant>`` from the checkpoint's training metadata).
 

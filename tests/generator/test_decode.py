@@ -128,7 +128,7 @@ def naive(model, bounds, job, opt):
     key, draws, fails, restarts, rejected = job.key, 0, 0, 0, 0
     boxes, cats = [], []
     dead: dict[tuple[int, ...], set[int]] = {}  # tokens before a place -> categories a restart found a dead end at
-    sampled = False  # an attempt ended before placing anything: the later ones draw furniture attributes
+    sampled = False  # an attempt backed up to the first object: the later ones draw its attributes
 
     def cats_allowed(place):
         ok = cat_fixed.clone()
@@ -160,7 +160,7 @@ def naive(model, bounds, job, opt):
             continue
         row_cat = seq[6 * (q // 6)]
         furniture = 3 <= row_cat < 31
-        tok = int(lg[:256].argmax()) if furniture and not sampled else draw(lg, values)
+        tok = int(lg[:256].argmax()) if furniture and not (sampled and 6 * (q // 6) == P) else draw(lg, values)
         seq.append(tok)
         if not (furniture and q % 6 == 5):
             continue
@@ -188,7 +188,7 @@ def naive(model, bounds, job, opt):
                 return seq[:start] + [tk.STOP], rejected, restarts
             if opt.restart == "avoid" and start - 6 > P:  # the last object it placed led nowhere
                 dead.setdefault(tuple(seq[: start - 6]), set()).add(seq[start - 6])
-            elif opt.restart == "avoid":  # it placed one object or none: draw attributes from now on
+            elif opt.restart == "avoid":  # it placed one object or none: draw the first one's attributes
                 sampled = True
             restarts += 1
             fails = 0
@@ -230,9 +230,9 @@ def test_the_batched_engine_decodes_exactly_what_a_naive_decoder_does(floor_plan
     stats = dc.DecodeStats()
     results = dc.decode(model, bounds, jobs, opt, stats)
     assert stats.rejected > 0 and stats.checks > 0 and stats.known_repeats > 0  # roll-backs happened
-    # spare slots fork the retries of arg-max attempts (an attempt that draws its attributes never forks)
-    assert stats.forks > 0 or stats.sampled_attempts > 0 if slots > len(jobs) else True
-    assert stats.sampled_attempts > 0 if restart == "avoid" else stats.sampled_attempts == 0
+    # spare slots fork the retries of arg-max attempts (a first object that is drawn never forks)
+    assert stats.forks > 0 or stats.first_drawn > 0 if slots > len(jobs) else True
+    assert stats.first_drawn > 0 if restart == "avoid" else stats.first_drawn == 0
     if slots > len(jobs) and restarts > 1 and restart == "repeat":  # attempts decoded side by side, some dropped
         assert stats.ahead > 0 and stats.cancelled > 0
     for job, res in zip(jobs, results, strict=True):
