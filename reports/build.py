@@ -131,7 +131,8 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
     text = ("The metrics the field reports beside a user study (evalkit metrics). FID and KID compare Inception "
             "features of 256² top-down images with the ground truth's (n images per source beside every value; FID "
             "is biased upward at small n, KID is not; FID excess is FID less what two samples of one distribution "
-            "give at the same n, from random splits of the pooled images, so 0 means as alike as that); SCA is the balanced test accuracy of a small CNN telling a source's "
+            "give at the same n, from random splits of the pooled images, so 0 means as alike as that); SCA is "
+            "the balanced test accuracy of a small CNN telling a source's "
             "images from real rooms' (the ground truth and, where the data set has one, its training split) over 5 "
             "folds split by floor plan (50 % = indistinguishable); category "
             "KL is KL(ground truth || source) of furniture-category frequencies; navigability is the share of free "
@@ -142,7 +143,8 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
     n_fid = int(metrics.loc[metrics["metric"] == "fid", "n"].max()) if "fid" in present else 0
     n_geo = int(n.get("navigability", 0))
     if n_fid and n_geo and n_fid < n_geo:
-        text += (f" FID, FID excess and KID use a per-source subset of {n_fid} layouts spread over the floor plans (the "
+        text += (f" FID, FID excess and KID use a per-source subset of {n_fid} layouts spread over the floor plans "
+                 "(the "
                  f"[metrics] image_layouts option), the plausibility metrics up to {n_geo} per source.")
     n_sca = int(n.get("sca", 0))
     if n_sca and n_geo and n_sca < n_geo:

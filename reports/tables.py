@@ -210,7 +210,8 @@ def rel(run: RunFolder, path: Path) -> str:
     return str(Path(path).relative_to(run.root))
 
 
-METRIC_LABELS = {"fid": "FID", "fid_excess": "FID excess", "fid_inf": "FID∞", "kid": "KID", "sca": "SCA", "ckl": "category KL",
+METRIC_LABELS = {"fid": "FID", "fid_excess": "FID excess", "fid_inf": "FID∞", "kid": "KID", "sca": "SCA",
+                 "ckl": "category KL",
                  "navigability": "navigability",
                  "access_reachable": "every access side reachable", "opening_clearance": "openings blocked",
                  "out_of_bounds": "footprint out of bounds"}  # fmt: skip

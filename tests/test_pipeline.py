@@ -38,7 +38,8 @@ def test_a_stage_beside_is_stopped_when_the_pipeline_stops(tmp_path, monkeypatch
 
     run = RunFolder(tmp_path / "run")
     run.root.mkdir()
-    monkeypatch.setattr("evalkit.pipeline._command", lambda argv: [sys.executable, "-c", "import time; time.sleep(120)"])
+    sleep = [sys.executable, "-c", "import time; time.sleep(120)"]
+    monkeypatch.setattr("evalkit.pipeline._command", lambda argv: sleep)
     b = _Beside("[4/9] metrics", Stage("metrics", lambda r: [], lambda r: [], lambda r: []), run)
     assert b.proc.poll() is None
     t0 = time.perf_counter()
