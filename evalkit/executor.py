@@ -17,6 +17,7 @@ import os
 import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -26,6 +27,7 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 _STATE: dict[Any, Any] = {}
+WORKER_DEATHS = 2  # pools a call may lose to dying workers before it gives up
 
 
 def worker_state(key: Any, factory: Callable[[], T]) -> T:
@@ -134,21 +136,42 @@ class Executor:
         return out
 
     def _local(self, fn, items, bar) -> Iterator[tuple[int, Any]]:
-        if self._pool is None:
-            # spawn, not fork: forking a process that already runs torch's thread pools can deadlock.
-            ctx = multiprocessing.get_context("spawn")
-            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_init_worker)
-        pending = {self._pool.submit(fn, item): i for i, item in enumerate(items)}
-        try:
-            while pending:
-                done, _ = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    i = pending.pop(fut)
-                    yield i, fut.result()
-                    bar.update()
-        finally:
-            for fut in pending:
-                fut.cancel()
+        """Items on the local workers. A worker that dies (a crash in native code, the kernel's
+        out-of-memory killer) breaks the pool: a fresh one takes the items not yet done, up to
+        :data:`WORKER_DEATHS` times in one call (every stage's items may run twice: each writes
+        its files atomically); after that the call stops with a one-line error, its finished
+        items kept."""
+        todo = list(range(len(items)))
+        deaths = 0
+        while todo:
+            if self._pool is None:
+                # spawn, not fork: forking a process that already runs torch's thread pools can deadlock.
+                ctx = multiprocessing.get_context("spawn")
+                self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_init_worker)
+            pending = {self._pool.submit(fn, items[i]): i for i in todo}
+            try:
+                while pending:
+                    done, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        result = fut.result()  # a dead worker raises here, its item still pending
+                        i = pending.pop(fut)
+                        yield i, result
+                        bar.update()
+                todo = []
+            except BrokenProcessPool as exc:
+                deaths += 1
+                todo = sorted(pending.values())
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
+                if deaths > WORKER_DEATHS:
+                    raise EvalkitError(f"a worker process died {deaths} times ({exc}); {len(items) - len(todo)} of "
+                                       f"{len(items)} items finished and are kept: run the command again to go "
+                                       "on") from None  # fmt: skip
+                print(f"evalkit: a worker process died ({exc}); {len(todo)} items go to fresh workers",
+                      file=sys.stderr, flush=True)  # fmt: skip
+            finally:
+                for fut in pending:
+                    fut.cancel()
 
     def _dask(self, fn, items, bar) -> Iterator[tuple[int, Any]]:
         if self._client is None:
