@@ -145,9 +145,7 @@ class Executor:
         deaths = 0
         while todo:
             if self._pool is None:
-                # spawn, not fork: forking a process that already runs torch's thread pools can deadlock.
-                ctx = multiprocessing.get_context("spawn")
-                self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_init_worker)
+                self._pool = process_pool(self.workers)
             pending = {self._pool.submit(fn, items[i]): i for i in todo}
             try:
                 while pending:
@@ -190,6 +188,13 @@ class Executor:
         for fut in as_completed(futures):
             yield index[fut.key], fut.result()
             bar.update()
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """Local worker processes, each on one thread: spawned, not forked (forking a process that
+    already runs torch's thread pools can deadlock). Every pool of the project comes from here."""
+    ctx = multiprocessing.get_context("spawn")
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker)
 
 
 def _init_worker() -> None:

@@ -195,11 +195,9 @@ class _Examples:
     def __init__(self, rows: list[dict], layouts: list, folder: Path):
         self.rows, self.pool, self.future = rows, None, None
         if len(layouts) >= PLANS_IN_BACKGROUND:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
+            from evalkit.executor import process_pool
 
-            # spawned, not forked: the parent has torch's thread pools running
-            self.pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+            self.pool = process_pool(1)
             self.future = self.pool.submit(_draw_plans, layouts, str(folder))
         else:
             _draw_plans(layouts, str(folder))

@@ -492,10 +492,9 @@ class _Classifiers:
     def submit(self, head: tuple, args: tuple) -> None:
         if self.workers > 1:
             if self.pool is None:
-                import multiprocessing
-                from concurrent.futures import ProcessPoolExecutor
+                from evalkit.executor import process_pool
 
-                self.pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+                self.pool = process_pool(self.workers)
             self.items.append((head, self.pool.submit(_one_classifier, args, self.opts)))
         else:
             self.items.append((head, args))
