@@ -69,15 +69,19 @@ def overlap_ratios(batch: LayoutBatch) -> tuple[torch.Tensor, torch.Tensor]:
     return ratio + ratio.transpose(1, 2), cand
 
 
-def inside_fraction(batch: LayoutBatch) -> torch.Tensor:
+def inside_fraction(batch: LayoutBatch, mask: torch.Tensor | None = None) -> torch.Tensor:
     """(B, N): share of each footprint inside the floor plan (a zero-area footprint counts 1 when
-    its centre is inside); padding gets 1."""
-    inside = geometry.box_polygon_intersection_area(batch.boxes, batch.vertices)
+    its centre is inside), for the objects of ``mask`` (B, N) (default: every real object); the
+    others, padding among them, get 1."""
+    mask = batch.mask if mask is None else mask & batch.mask
+    inside = geometry.box_polygon_intersection_area(batch.boxes, batch.vertices, mask)
     area = geometry.box_area(batch.boxes)
     frac = (inside / area.clamp_min(1e-12)).clamp(0, 1)
-    centre_in = geometry.points_in_polygon(batch.boxes[..., :2], batch.vertices).to(frac.dtype)
-    frac = torch.where(area > 1e-12, frac, centre_in)
-    return torch.where(batch.mask, frac, torch.ones_like(frac))
+    small = area <= 1e-12
+    if small.any():
+        centre_in = geometry.points_in_polygon(batch.boxes[..., :2], batch.vertices).to(frac.dtype)
+        frac = torch.where(small, centre_in, frac)
+    return torch.where(mask, frac, torch.ones_like(frac))
 
 
 @dataclass
@@ -87,7 +91,8 @@ class CollisionReport:
     - ``pairs``: (P, 3) long, rows ``(layout, i, j)`` with object indices in layout order, i < j.
     - ``ratio``: (P,) intersection over the smaller footprint for each offending pair.
     - ``count``: (B,) number of offending pairs per layout.
-    - ``inside``: (B, N) inside fraction of each object (1 for padding).
+    - ``inside``: (B, N) inside fraction of each furniture object (1 for padding, doors and
+      windows, which stand in the walls).
     - ``furniture``: (B, N) bool.
     """
 
@@ -124,5 +129,5 @@ def check(batch: LayoutBatch, threshold: float = THRESHOLD) -> CollisionReport:
         ratio, cand = overlap_ratios(batch)
         bad = cand & (ratio > threshold)
         idx = bad.nonzero()  # (P, 3) sorted by layout, then i, then j
-        return CollisionReport(idx, ratio[bad], bad.sum((1, 2)), inside_fraction(batch),
-                               furniture_mask(batch))  # fmt: skip
+        furniture = furniture_mask(batch)
+        return CollisionReport(idx, ratio[bad], bad.sum((1, 2)), inside_fraction(batch, furniture), furniture)

@@ -161,9 +161,15 @@ def _group(batch: LayoutBatch, role: str | Sequence[str]) -> _Group:
     for r in roles:
         table |= role_table(r, batch.category.device)
     member = table[batch.category] & batch.mask  # (B, N)
-    K = max(int(member.sum(1).max()) if member.numel() else 0, 1)
-    order = torch.sort((~member).to(torch.int8), dim=1, stable=True).indices[:, :K]
-    mask = torch.gather(member, 1, order)
+    count = member.sum(1)
+    K = max(int(count.max()) if member.numel() else 0, 1)
+    # the members' indices to the front, in order: each goes to its rank among them, the rest to
+    # a spare slot that is cut off
+    B, N = member.shape
+    rank = torch.where(member, member.cumsum(1) - 1, K)
+    idx = torch.arange(N, device=member.device).expand(B, N)
+    order = torch.zeros(B, K + 1, dtype=torch.long, device=member.device).scatter_(1, rank, idx)[:, :K]
+    mask = torch.arange(K, device=member.device) < count.unsqueeze(1)
     boxes = torch.gather(batch.boxes, 1, order.unsqueeze(-1).expand(-1, -1, 5))
     return _Group(boxes[..., :2], facing(boxes[..., 4]), boxes, mask)
 
@@ -303,9 +309,20 @@ def pairwise_overlap(a: torch.Tensor, b: torch.Tensor, pair_mask: torch.Tensor) 
 
     a, b : (..., 5) broadcast to the shape of pair_mask (...,) — returns (...,)
     Only pairs whose bounding circles meet and that no separating axis splits are clipped; the
-    others' area is exactly 0.
+    others' area is exactly 0. Without gradients, pairs of axis-aligned boxes are not clipped
+    either: their area is the product of their extents' overlaps.
     """
     shape = pair_mask.shape
+    area = None
+    if not (torch.is_grad_enabled() and (a.requires_grad or b.requires_grad)):
+        # Without gradients, pairs of axis-aligned boxes take the product of their extents'
+        # overlaps (exact, and far cheaper than clipping); the rest are clipped below.
+        (lo_a, hi_a, al_a), (lo_b, hi_b, al_b) = geometry.aabb_if_aligned(a), geometry.aabb_if_aligned(b)
+        both = pair_mask & al_a & al_b
+        ext = [(torch.minimum(hi_a[..., k], hi_b[..., k]) - torch.maximum(lo_a[..., k], lo_b[..., k])).clamp_min_(0)
+               for k in (0, 1)]  # fmt: skip
+        area = torch.where(both, ext[0] * ext[1], torch.zeros_like(ext[0]))
+        pair_mask = pair_mask & ~both
     a = a.expand(*shape, 5)
     b = b.expand(*shape, 5)
     with torch.no_grad():
@@ -316,7 +333,7 @@ def pairwise_overlap(a: torch.Tensor, b: torch.Tensor, pair_mask: torch.Tensor) 
         where = tuple(w[keep] for w in where)
         keep = geometry.boxes_may_overlap(a_sel[keep], b_sel[keep])
         where = tuple(w[keep] for w in where)
-    area = a.new_zeros(shape)
+    area = a.new_zeros(shape) if area is None else area
     if where[0].numel():
         area = area.index_put(where, geometry.box_intersection_area(a[where], b[where]))
     return area
@@ -330,8 +347,10 @@ def access_regions(batch: LayoutBatch, cfg: ErgoConfig = DEFAULT) -> AccessRegio
     pair_mask = rmask.unsqueeze(-1) & blocks.unsqueeze(2)  # (B, N, 2, N)
     overlap = pairwise_overlap(regions.unsqueeze(3), batch.boxes[:, None, None], pair_mask)
     covered = overlap.sum(-1)  # (B, N, 2)
-    outside = geometry.box_outside_area(regions.reshape(B, N * 2, 5), batch.vertices).reshape(B, N, 2)
-    outside = torch.where((kind == REGION_OPENING).unsqueeze(-1), torch.zeros_like(outside), outside)
+    # an opening's regions count no wall: only the others meet the floor plan
+    wanted = rmask & (kind != REGION_OPENING).unsqueeze(-1)
+    outside = geometry.box_outside_area(regions.reshape(B, N * 2, 5), batch.vertices, wanted.reshape(B, N * 2))
+    outside = outside.reshape(B, N, 2)
     area = geometry.box_area(regions)
     frac = (covered + outside) / area.clamp_min(1e-12)
     frac = torch.where(rmask, frac.clamp(max=1.0), torch.zeros_like(frac))

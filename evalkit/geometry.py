@@ -119,6 +119,25 @@ def box_intersection_area(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.minimum(clip_area(ca, cb), smaller).reshape(shape)
 
 
+# A box is axis-aligned when |sin θ cos θ| is below this: θ a multiple of π/2 up to rounding (the
+# float32 value of π/2 gives 4e-8).
+ALIGNED_TOL = 1e-6
+
+
+def aabb_if_aligned(boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each box's axis-aligned extent and whether the box is axis-aligned (so the extent is its
+    footprint, exactly up to rounding).
+
+    boxes : (..., 5) — returns lo (..., 2), hi (..., 2), aligned (...,) bool
+    """
+    c, s = torch.cos(boxes[..., 4]), torch.sin(boxes[..., 4])
+    aligned = (c * s).abs() < ALIGNED_TOL
+    turned = (s.abs() > c.abs()).unsqueeze(-1)  # a quarter turn swaps width and depth
+    wd = boxes[..., 2:4]
+    half = torch.where(turned, wd.flip(-1), wd) / 2
+    return boxes[..., :2] - half, boxes[..., :2] + half, aligned
+
+
 def boxes_may_overlap(a: torch.Tensor, b: torch.Tensor, eps: float = 1e-9) -> torch.Tensor:
     """Separating-axis test: False where the boxes' interiors are certainly apart (touching counts
     as apart). a, b : (..., 5) -> (...,) bool."""
@@ -179,40 +198,123 @@ def segments_cross_boxes(a: torch.Tensor, b: torch.Tensor, boxes: torch.Tensor, 
     return ok & (t0 < t1)
 
 
-def box_polygon_intersection_area(boxes: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
+def _convex(vertices: torch.Tensor) -> torch.Tensor:
+    """(B, V, 2) counter-clockwise polygons -> (B,) bool: no vertex turns clockwise (repeated
+    vertices of padding turn neither way)."""
+    e = torch.roll(vertices, -1, dims=1) - vertices  # (B, V, 2)
+    en = torch.roll(e, -1, dims=1)
+    turn = e[..., 0] * en[..., 1] - e[..., 1] * en[..., 0]
+    return (turn >= 0).all(-1)
+
+
+def _fan_clip_area(corners_: torch.Tensor, tri: torch.Tensor, sign: torch.Tensor) -> torch.Tensor:
+    """Area of quads inside their signed triangle fans, clipping each quad only against the
+    triangles whose bounding boxes meet its own (the others contribute exactly 0).
+
+    corners_ : (P, 4, 2) — tri : (P, T, 3, 2) — sign : (P, T) — returns (P,)
+    """
+    with torch.no_grad():
+        lo, hi = corners_.amin(1, keepdim=True), corners_.amax(1, keepdim=True)  # (P, 1, 2)
+        meet = ((tri.amin(2) < hi) & (tri.amax(2) > lo)).all(-1) & (sign != 0)  # (P, T)
+        ip, it = meet.nonzero(as_tuple=True)
+    part = clip_area(corners_[ip], tri[ip, it]) * sign[ip, it]
+    return corners_.new_zeros(corners_.shape[0]).index_add(0, ip, part)
+
+
+def _rectilinear(vertices: torch.Tensor) -> torch.Tensor:
+    """(B, V, 2) -> (B,) bool: every edge is exactly horizontal or vertical."""
+    e = torch.roll(vertices, -1, dims=1) - vertices
+    return ((e[..., 0] == 0) | (e[..., 1] == 0)).all(-1)
+
+
+def _strip_area(lo: torch.Tensor, hi: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
+    """Area of axis-aligned rectangles ``[lo, hi]`` inside their rectilinear polygon.
+
+    lo, hi : (B, N, 2) — vertices : (B, V, 2) counter-clockwise, every edge horizontal or
+    vertical — returns (B, N)
+
+    Over the rectangle's columns, a counter-clockwise boundary runs left to right along the bottom
+    of each stretch of the polygon and right to left along its top, so ``-∮ f(y) dx`` with
+    ``f(y) = clamp(y, y0, y1) - y0``, the boundary cut to the rectangle's columns, is the part of
+    every stretch inside the rectangle: the area, exactly. Vertical edges have ``dx = 0``, so only
+    horizontal ones count.
+    """
+    xa, ya = vertices[:, None, :, 0], vertices[:, None, :, 1]  # (B, 1, V)
+    xb, yb = torch.roll(xa, -1, dims=-1), torch.roll(ya, -1, dims=-1)
+    x0, y0 = lo[..., 0:1], lo[..., 1:2]  # (B, N, 1)
+    x1, y1 = hi[..., 0:1], hi[..., 1:2]
+    dx = torch.clamp(xb, x0, x1) - torch.clamp(xa, x0, x1)  # (B, N, V)
+    f = torch.clamp(ya, y0, y1) - y0
+    area = -(torch.where(ya == yb, f * dx, torch.zeros_like(dx))).sum(-1)
+    full = (x1 - x0).squeeze(-1) * (y1 - y0).squeeze(-1)
+    return torch.minimum(area.clamp_min(0), full)
+
+
+def box_polygon_intersection_area(boxes: torch.Tensor, vertices: torch.Tensor,
+                                  mask: torch.Tensor | None = None) -> torch.Tensor:  # fmt: skip
     """Area of each box inside its polygon.
 
-    boxes : (B, N, 5) — vertices : (B, V, 2) counter-clockwise simple polygon — returns (B, N)
+    boxes : (B, N, 5) — vertices : (B, V, 2) counter-clockwise simple polygon — mask : (B, N) bool,
+    the boxes wanted (default: all) — returns (B, N), 0 where ``mask`` is False
 
-    A box that no polygon edge passes through lies wholly inside or wholly outside (decided by its
-    centre); only boxes the boundary crosses are clipped against the polygon's triangle fan.
+    Without gradients, an axis-aligned box in a rectilinear polygon takes the exact strip formula
+    (:func:`_strip_area`). Of the others, a box that no polygon edge passes through lies wholly
+    inside or wholly outside (decided by its centre); only boxes the boundary crosses are clipped:
+    against the polygon itself where it is convex, else against the triangles of its fan that
+    the box's bounding box meets.
     """
     B, N = boxes.shape[:2]
-    area = box_area(boxes)
     if B * N == 0:
-        return area
+        return box_area(boxes)
+    wanted = torch.ones(B, N, dtype=torch.bool, device=boxes.device) if mask is None else mask
+    out = boxes.new_zeros(B, N)
+    if not (torch.is_grad_enabled() and (boxes.requires_grad or vertices.requires_grad)):
+        lo, hi, aligned = aabb_if_aligned(boxes)
+        fast = wanted & aligned & _rectilinear(vertices).unsqueeze(1)
+        if fast.any():
+            out = torch.where(fast, _strip_area(lo, hi, vertices), out)
+            wanted = wanted & ~fast
+    if not wanted.any():
+        return out
+    return out + _clipped_area(boxes, vertices, wanted)
+
+
+def _clipped_area(boxes: torch.Tensor, vertices: torch.Tensor, wanted: torch.Tensor) -> torch.Tensor:
+    """:func:`box_polygon_intersection_area` of the boxes of ``wanted`` by clipping; 0 elsewhere."""
+    B, N = boxes.shape[:2]
+    area = box_area(boxes)
     with torch.no_grad():
-        a = vertices.unsqueeze(1)  # (B, 1, V, 2)
-        crossed = segments_cross_boxes(a, torch.roll(a, -1, dims=2), boxes.unsqueeze(2)).any(-1)  # (B, N)
+        ib, inn = wanted.nonzero(as_tuple=True)
+        sel = boxes[ib, inn]  # (Q, 5)
+        a = vertices[ib]  # (Q, V, 2)
+        crossed = segments_cross_boxes(a, torch.roll(a, -1, dims=1), sel.unsqueeze(1)).any(-1)  # (Q,)
         # no edge through the interior: the interior is all inside or all outside, as its centre is
-        centre_in = points_in_polygon(boxes[..., :2], vertices)
-    out = torch.where(centre_in & ~crossed, area, torch.zeros_like(area))
-    ib, inn = crossed.nonzero(as_tuple=True)
+        centre_in = points_in_polygon(sel[:, None, :2], a)[:, 0]
+        whole = torch.zeros(B, N, dtype=torch.bool, device=boxes.device)
+        whole[ib, inn] = centre_in & ~crossed
+    out = torch.where(whole, area, torch.zeros_like(area))
+    ib, inn = ib[crossed], inn[crossed]
     if ib.numel() == 0:
         return out
-    tri, sign = fan_triangles(vertices)  # (B, T, 3, 2), (B, T)
-    T = tri.shape[1]
-    cb = corners(boxes[ib, inn])  # (P, 4, 2)
-    subj = cb.unsqueeze(1).expand(-1, T, 4, 2).reshape(-1, 4, 2)
-    clip = tri[ib].reshape(-1, 3, 2)
-    exact_area = (clip_area(subj, clip).reshape(-1, T) * sign[ib]).sum(-1).clamp_min(0)
-    return out.index_put((ib, inn), exact_area)
+    cb = corners(boxes[ib, inn])  # (P, 4, 2), differentiable
+    exact = cb.new_zeros(ib.shape[0])
+    convex = _convex(vertices)[ib]
+    if convex.any():
+        exact = exact.index_put((convex.nonzero(as_tuple=True)[0],), clip_area(cb[convex], vertices[ib[convex]]))
+    if not convex.all():
+        tri, sign = fan_triangles(vertices)  # (B, T, 3, 2), (B, T)
+        rest = ~convex
+        fan = _fan_clip_area(cb[rest], tri[ib[rest]], sign[ib[rest]]).clamp_min(0)
+        exact = exact.index_put((rest.nonzero(as_tuple=True)[0],), fan)
+    return out.index_put((ib, inn), exact)
 
 
-def box_outside_area(boxes: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
-    """Area of each box outside its polygon: (B, N, 5), (B, V, 2) -> (B, N)."""
-    inside = box_polygon_intersection_area(boxes, vertices)
-    return (box_area(boxes) - inside).clamp_min(0)
+def box_outside_area(boxes: torch.Tensor, vertices: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Area of each box outside its polygon: (B, N, 5), (B, V, 2) -> (B, N); 0 where ``mask``
+    (B, N) is False."""
+    inside = box_polygon_intersection_area(boxes, vertices, mask)
+    outside = (box_area(boxes) - inside).clamp_min(0)
+    return outside if mask is None else torch.where(mask, outside, torch.zeros_like(outside))
 
 
 def points_in_polygon(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:

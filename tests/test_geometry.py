@@ -156,3 +156,70 @@ def test_gradients_finite_at_degenerate_input():
     b = torch.tensor([[0.0, 0.0, 1.0, 1.0, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
     geometry.box_intersection_area(a, b).sum().backward()
     assert torch.isfinite(a.grad).all()
+
+
+# ---------------------------------------------------------------------------------------------------
+# Fast paths: without gradients, axis-aligned boxes skip clipping. They must give the clipped values.
+
+QUARTER_TURNS = [0.0, math.pi / 2, math.pi, -math.pi / 2, float(np.float32(math.pi / 2))]
+
+
+def _aligned_boxes(rng: np.random.Generator, n: int, lo: float, hi: float) -> torch.Tensor:
+    b = np.empty((n, 5))
+    b[:, :2] = rng.uniform(lo, hi, (n, 2))
+    b[:, 2:4] = rng.uniform(0.0, 2.0, (n, 2))
+    b[: n // 20, 2] = 0.0  # some zero-width boxes
+    b[:, 4] = rng.choice(QUARTER_TURNS, n)
+    return torch.tensor(b, dtype=torch.float64)
+
+
+def _clipped_inside(boxes: torch.Tensor, verts: torch.Tensor) -> torch.Tensor:
+    """The clipping path, forced by asking for gradients."""
+    with torch.enable_grad():
+        x = boxes.clone().requires_grad_(True)
+        return geometry.box_polygon_intersection_area(x, verts).detach()
+
+
+@pytest.mark.parametrize("verts", [L_VERTS, [(0, 0), (3, 0), (3, 2.5), (0, 2.5)],
+                                   [(-y, x) for x, y in L_VERTS]])  # fmt: skip
+def test_strip_formula_matches_shapely_and_clipping(verts):
+    rng = np.random.default_rng(7)
+    boxes = _aligned_boxes(rng, 2000, -1.0, 5.0)
+    if min(x for x, _ in verts) < 0:  # the turned L lies at x in [-4, 0]
+        boxes[:, 0] -= 4.0
+    tv = torch.tensor([verts], dtype=torch.float64)
+    with torch.no_grad():
+        got = geometry.box_polygon_intersection_area(boxes[None], tv)[0]
+    room = Polygon(verts)
+    ref = np.array([_poly(b).intersection(room).area if _poly(b).is_valid else 0.0 for b in boxes])
+    # float32's π/2 turns a box by 4e-8 rad from the axes: the areas differ by that much
+    assert np.abs(got.numpy() - ref).max() < 1e-7
+    assert torch.allclose(got, _clipped_inside(boxes[None], tv)[0], atol=1e-7)
+
+
+def test_mask_selects_boxes_and_zeroes_the_rest():
+    rng = np.random.default_rng(8)
+    boxes = torch.cat([_aligned_boxes(rng, 30, -1, 5), _boxes(rng, 30) + torch.tensor([2.0, 2.0, 0, 0, 0])])
+    boxes = boxes.reshape(3, 20, 5)
+    verts = torch.tensor([L_VERTS] * 3, dtype=torch.float64)
+    mask = torch.tensor(rng.random((3, 20)) < 0.5)
+    full = geometry.box_polygon_intersection_area(boxes, verts)
+    part = geometry.box_polygon_intersection_area(boxes, verts, mask)
+    assert torch.equal(part, torch.where(mask, full, torch.zeros_like(full)))
+    assert torch.equal(geometry.box_outside_area(boxes, verts, mask)[~mask], torch.zeros(int((~mask).sum()),
+                       dtype=torch.float64))  # fmt: skip
+
+
+def test_aligned_pairs_match_clipping():
+    from evalkit.ergonomics import pairwise_overlap
+
+    rng = np.random.default_rng(9)
+    a = torch.cat([_aligned_boxes(rng, 300, 0, 2), _boxes(rng, 100)]).reshape(40, 10, 5)
+    b = torch.cat([_aligned_boxes(rng, 300, 0, 2), _boxes(rng, 100)]).reshape(40, 10, 5)
+    mask = torch.tensor(rng.random((40, 10, 10)) < 0.7)
+    with torch.no_grad():
+        fast = pairwise_overlap(a.unsqueeze(2), b.unsqueeze(1), mask)
+    with torch.enable_grad():
+        slow = pairwise_overlap(a.unsqueeze(2).requires_grad_(True), b.unsqueeze(1), mask).detach()
+    assert torch.allclose(fast, slow, atol=1e-7)
+    assert (fast[~mask] == 0).all() and (fast[mask] > 0).any()

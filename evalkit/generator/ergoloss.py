@@ -62,7 +62,8 @@ def replaced_scores(batch: LayoutBatch, layout: torch.Tensor, obj: torch.Tensor,
         blocks = ergonomics._blockers(batch)  # (B, N, N)
         pair_mask = rmask.unsqueeze(-1) & blocks.unsqueeze(2)  # (B, N, 2, N)
         overlap = ergonomics.pairwise_overlap(regions.unsqueeze(3), batch.boxes[:, None, None], pair_mask)
-        outside = geometry.box_outside_area(regions.reshape(B, N * 2, 5), batch.vertices).reshape(B, N, 2)
+        wanted = (rmask & (kind != ergonomics.REGION_OPENING).unsqueeze(-1)).reshape(B, N * 2)
+        outside = geometry.box_outside_area(regions.reshape(B, N * 2, 5), batch.vertices, wanted).reshape(B, N, 2)
     # --- the modified layouts
     sel_obj = torch.arange(N, device=dev).unsqueeze(0) == obj.unsqueeze(1)  # (R, N)
     sel = sel_obj.unsqueeze(-1) & (torch.arange(5, device=dev).unsqueeze(0) == column.unsqueeze(1)).unsqueeze(1)

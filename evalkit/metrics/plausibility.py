@@ -186,7 +186,7 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     # out of bounds: exact areas
     furn = batch.mask & ~role_table("opening", cat.device)[cat]
     area_all = geometry.box_area(boxes) * furn
-    outside = geometry.box_outside_area(boxes, batch.vertices) * furn
+    outside = geometry.box_outside_area(boxes, batch.vertices, furn)
     total = area_all.sum(1)
     oob = torch.where(total > 0, outside.sum(1) / total.clamp_min(1e-12), torch.zeros_like(total))
     return {"navigability": nav, "access_reachable": access, "door_blocked": mean_over(door & opening),
