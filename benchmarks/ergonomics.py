@@ -2,9 +2,11 @@
 layouts scored one at a time through the same code, measured side by side in one run; then
 `evalkit score FILE` end to end on the same layouts written to a file, against the reader and
 writer it had before (the per-record reader, one record dict per layout, pandas' CSV writer), each
-command's start-up measured on a one-layout file and subtracted, and where the time goes.
+command's start-up measured on a one-layout file and subtracted, and where the time goes; with
+`--against CHECKOUT`, that checkout's `evalkit score` runs side by side too.
 
     .venv/bin/python benchmarks/ergonomics.py [--rooms 10000] [--batch-size 2048] [--single 500]
+                                              [--against ../evalkit-before]
 
 Targets (2 CPU cores): at least 10,000 layouts/s batched; `evalkit score FILE` at least 20,000
 layouts/s, start-up excluded.
@@ -75,17 +77,19 @@ def old_score(path: str, out: str) -> None:
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _run(cmd: list[str]) -> float:
-    """Seconds one command takes, run with this checkout's evalkit on one thread (as the CLI)."""
-    path = os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+def _run(cmd: list[str], root: Path = ROOT) -> float:
+    """Seconds one command takes, run with the evalkit of the checkout ``root`` on one thread (as
+    the CLI)."""
+    path = os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])
     env = os.environ | {"OMP_NUM_THREADS": "1", "PYTHONPATH": path}
     t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env, cwd=ROOT)
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env, cwd=root)
     return time.perf_counter() - t0
 
 
-def cli_figure(layouts, repeats: int) -> None:
-    """`evalkit score FILE` end to end, new against old, start-up subtracted; then a stage profile."""
+def cli_figure(layouts, repeats: int, against: Path | None = None) -> None:
+    """`evalkit score FILE` end to end, new against old (and against another checkout's command
+    where given), start-up subtracted; then a stage profile."""
     from evalkit import scoring
     from evalkit.layout_bulk import read_columns
 
@@ -93,20 +97,26 @@ def cli_figure(layouts, repeats: int) -> None:
         big = write_layouts(Path(tmp) / "rooms.jsonl", layouts)
         tiny = write_layouts(Path(tmp) / "one.jsonl", layouts[:1])
         out = str(Path(tmp) / "scores.csv")
-        commands = {"new": [sys.executable, "-m", "evalkit", "score"],
-                    "old": [sys.executable, __file__, "--old-score"]}  # fmt: skip
+        score = [sys.executable, "-m", "evalkit", "score"]
+        commands = {"new": (score, ROOT), "old": ([sys.executable, __file__, "--old-score"], ROOT)}
+        if against is not None:
+            commands["against"] = (score, against)
         best = {(k, f): float("inf") for k in commands for f in ("big", "tiny")}
         for _ in range(repeats):  # interleaved, best of each
-            for k, cmd in commands.items():
+            for k, (cmd, root) in commands.items():
                 for f, path in (("big", big), ("tiny", tiny)):
-                    best[k, f] = min(best[k, f], _run([*cmd, str(path), "--out", out]))
+                    best[k, f] = min(best[k, f], _run([*cmd, str(path), "--out", out], root))
         rate = {k: (len(layouts) - 1) / max(best[k, "big"] - best[k, "tiny"], 1e-9) for k in commands}
         n = len(layouts)
         print(f"\n`evalkit score FILE` on {n} layouts ({big.stat().st_size / 2**20:.1f} MiB), start-up subtracted:")
-        for k, label in (("old", "before (per-record reader, pandas writer)"), ("new", "after (bulk reader)")):
-            print(f"  {label:<44}{rate[k]:>10,.0f} layouts/s  ({best[k, 'big']:.2f} s - start-up "
+        labels = {"old": "per-record reader, pandas writer", "against": f"the command of {against}",
+                  "new": "this checkout's command"}  # fmt: skip
+        for k in commands:
+            print(f"  {labels[k]:<44}{rate[k]:>10,.0f} layouts/s  ({best[k, 'big']:.2f} s - start-up "
                   f"{best[k, 'tiny']:.2f} s)")  # fmt: skip
-        print(f"  ratio after / before: {rate['new'] / rate['old']:.1f}x")
+        print(f"  ratio to the per-record reader: {rate['new'] / rate['old']:.1f}x")
+        if against is not None:
+            print(f"  ratio to {against}: {rate['new'] / rate['against']:.2f}x")
         verdict = "meets" if rate["new"] >= 20_000 else "MISSES"
         print(f"  target >= 20,000 layouts/s end to end: {verdict} ({rate['new']:,.0f})")
 
@@ -118,8 +128,8 @@ def cli_figure(layouts, repeats: int) -> None:
         cols = read_columns(big)
         stages["read and validate (bulk)"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        batches = list(cols.batches(1024))
-        stages["pad into batches"] = time.perf_counter() - t0
+        batches = list(cols.take(scoring._by_object_count(cols.object_counts())).batches(1024))
+        stages["pad into batches (by object count)"] = time.perf_counter() - t0
         with torch.no_grad():
             t0 = time.perf_counter()
             for b in batches:
@@ -130,8 +140,8 @@ def cli_figure(layouts, repeats: int) -> None:
                 collisions.check(b)
             stages["intersection rule"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        df = scoring.score_batches(batches)
-        stages["table (loss + rule + columns)"] = time.perf_counter() - t0
+        df = scoring.score_columns(cols)
+        stages["table (all of the above)"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         scoring.write_scores(df, out)
         stages["write scores.csv"] = time.perf_counter() - t0
@@ -140,7 +150,7 @@ def cli_figure(layouts, repeats: int) -> None:
         print("  where the time goes (one thread, in process):")
         for k, v in stages.items():
             share = "" if k.startswith("table") else f"{v / total:>6.0%}"
-            print(f"    {k:<34}{v:>7.3f} s {share}")
+            print(f"    {k:<38}{v:>7.3f} s {share}")
 
 
 def main() -> None:
@@ -153,6 +163,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cli-repeats", type=int, default=3, help="runs of each `evalkit score` command (0: skip)")
+    ap.add_argument("--against", type=Path, help="another checkout whose `evalkit score` runs side by side")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -208,7 +219,7 @@ def main() -> None:
     verdict = "meets" if rate_b >= 10_000 else "MISSES"
     print(f"target >= 10,000 layouts/s batched: {verdict} ({rate_b:,.0f})")
     if args.cli_repeats:
-        cli_figure(layouts, args.cli_repeats)
+        cli_figure(layouts, args.cli_repeats, args.against)
 
 
 if __name__ == "__main__":

@@ -158,6 +158,27 @@ class LayoutColumns:
         for start in range(0, len(self), batch_size):
             yield self.batch(start, start + batch_size, **kwargs)
 
+    def object_counts(self) -> np.ndarray:
+        """(len(self),) the number of objects of each layout."""
+        return np.diff(self.obj_start)
+
+    def take(self, order: np.ndarray) -> LayoutColumns:
+        """The layouts ``order`` (an index array), in that order, as columns of their own."""
+        order = np.asarray(order, np.int64)
+
+        def rows(start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            counts = np.diff(start)[order]
+            new_start = _starts(counts)
+            idx = np.arange(int(new_start[-1])) + np.repeat(start[order] - new_start[:-1], counts)
+            return idx, new_start
+
+        obj, obj_start = rows(self.obj_start)
+        vert, vert_start = rows(self.vert_start)
+        pick = order.tolist()
+        return LayoutColumns([self.ids[i] for i in pick], [self.room_types[i] for i in pick],
+                             [self.metas[i] for i in pick], obj_start, self.category[obj], self.boxes[obj],
+                             self.height[obj], vert_start, self.vertices[vert], self.raw_vertices[vert])  # fmt: skip
+
     def layouts(self) -> list[Layout]:
         """The layouts as :class:`~evalkit.layout.Layout` objects, equal to what the per-record
         reader builds."""

@@ -20,17 +20,37 @@ COLUMNS = ("id", "ergo", "ergo_raw", "E_access", "E_book", "E_tv", "E_computer",
 
 def score_table(layouts: Sequence[Layout], cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT, *,
                 batch_size: int = 1024, device: torch.device | str | None = None) -> pd.DataFrame:  # fmt: skip
-    """One row per layout with :data:`COLUMNS` (``E_*`` is NaN where the activity is impossible)."""
-    batches = (to_batch(layouts[start : start + batch_size], device=device)
-               for start in range(0, len(layouts), batch_size))  # fmt: skip
-    return score_batches(batches, cfg)
+    """One row per layout with :data:`COLUMNS` (``E_*`` is NaN where the activity is impossible),
+    in the order given; batched as :func:`score_columns` batches (the same values to the bit)."""
+    order = _by_object_count([len(lay.objects) for lay in layouts])
+    ordered = [layouts[i] for i in order.tolist()]
+    batches = (to_batch(ordered[start : start + batch_size], device=device)
+               for start in range(0, len(ordered), batch_size))  # fmt: skip
+    return _in_order(score_batches(batches, cfg), order)
 
 
 def score_columns(columns, cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT, *, batch_size: int = 1024,
                   device: torch.device | str | None = None) -> pd.DataFrame:  # fmt: skip
     """:func:`score_table` of a file read in bulk (:class:`evalkit.layout_bulk.LayoutColumns`),
-    padded batch by batch without a Layout object in between."""
-    return score_batches(columns.batches(batch_size, device=device), cfg)
+    padded batch by batch without a Layout object in between.
+
+    Layouts are batched with others of their object count, so a batch pads to its own largest
+    layout rather than the file's (the pairwise parts cost the square of that); rows come back in
+    the file's order."""
+    order = _by_object_count(columns.object_counts())
+    return _in_order(score_batches(columns.take(order).batches(batch_size, device=device), cfg), order)
+
+
+def _by_object_count(counts) -> np.ndarray:
+    """The order that batches layouts with others of their object count (stable)."""
+    return np.argsort(np.asarray(counts, np.int64), kind="stable")
+
+
+def _in_order(df: pd.DataFrame, order: np.ndarray) -> pd.DataFrame:
+    """The rows of ``df``, made in ``order``, back in the original order."""
+    back = np.empty_like(order)
+    back[order] = np.arange(len(order))
+    return df.iloc[back].reset_index(drop=True)
 
 
 def score_batches(batches: Iterable[LayoutBatch], cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT) -> pd.DataFrame:
