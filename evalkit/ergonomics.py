@@ -315,8 +315,6 @@ def pairwise_overlap(a: torch.Tensor, b: torch.Tensor, pair_mask: torch.Tensor) 
     shape = pair_mask.shape
     area = None
     if not (torch.is_grad_enabled() and (a.requires_grad or b.requires_grad)):
-        # Without gradients, pairs of axis-aligned boxes take the product of their extents'
-        # overlaps (exact, and far cheaper than clipping); the rest are clipped below.
         (lo_a, hi_a, al_a), (lo_b, hi_b, al_b) = geometry.aabb_if_aligned(a), geometry.aabb_if_aligned(b)
         both = pair_mask & al_a & al_b
         ext = [(torch.minimum(hi_a[..., k], hi_b[..., k]) - torch.maximum(lo_a[..., k], lo_b[..., k])).clamp_min_(0)

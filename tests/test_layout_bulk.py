@@ -113,6 +113,15 @@ def test_edge_cases_read_identically(tmp_path):
     assert [lay.objects[0] for lay in got] == [Object("bed", 1.0, 1.0, 1.0, 2.0, 0.0)] * 2 and metas == [{}, {}]
 
 
+def test_take_reorders_whole_layouts(synthetic_file):
+    cols = read_columns(synthetic_file)
+    lays = cols.layouts()
+    order = np.random.default_rng(0).permutation(len(lays))[: len(lays) - 3]
+    assert cols.take(order).layouts() == [lays[i] for i in order]
+    assert cols.object_counts().tolist() == [len(lay.objects) for lay in lays]
+    assert cols.take(np.zeros(0, np.int64)).layouts() == []
+
+
 def test_read_layouts_is_the_bulk_path(synthetic_file, monkeypatch):
     calls = []
     monkeypatch.setattr(layout_bulk, "iter_layouts", lambda p: calls.append(p) or iter(()))
