@@ -53,13 +53,20 @@ ensure_venv() {
   if [ -x .venv/bin/python ] && [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then return 0; fi
   [ -x .venv/bin/python ] || "$(find_python)" -m venv .venv
   echo "installing Python packages into .venv ($extras)"
-  # torch first, pinned: the CPU build; an unpinned resolve could pull a multi-GB CUDA build.
-  pip_quiet install -q --disable-pip-version-check torch==2.13.0
-  if [ "$extras" = base ]; then
-    pip_quiet install -q --disable-pip-version-check -e .
+  local spec="."; [ "$extras" = base ] || spec=".[$extras]"
+  # torch first, pinned, by pip: the CPU build; an unpinned resolve could pull a multi-GB CUDA build.
+  # Byte-compiling is left to the end, where it runs on every core.
+  pip_quiet install -q --disable-pip-version-check --no-compile torch==2.13.0
+  # The rest through uv, which fetches and unpacks in parallel (a third of pip's time); pip where
+  # uv cannot be had. torch, installed and satisfying the pin, is left as it is.
+  if pip_quiet install -q --disable-pip-version-check --no-compile uv && [ -x .venv/bin/uv ]; then
+    .venv/bin/uv pip install -q --python .venv/bin/python -e "$spec"
   else
-    pip_quiet install -q --disable-pip-version-check -e ".[$extras]"
+    pip_quiet install -q --disable-pip-version-check --no-compile -e "$spec"
   fi
+  # bytecode now, so that no later start compiles the libraries again (where the environment says
+  # not to write it at import, every start would)
+  .venv/bin/python -m compileall -q -j 0 .venv/lib/python3*/site-packages >/dev/null || true
   echo "$want" > "$stamp"
 }
 
