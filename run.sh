@@ -59,9 +59,10 @@ ensure_venv() {
   pip_quiet install -q --disable-pip-version-check --no-compile torch==2.13.0
   # The rest through uv, which fetches and unpacks in parallel (a third of pip's time); pip where
   # uv cannot be had. torch, installed and satisfying the pin, is left as it is.
-  if pip_quiet install -q --disable-pip-version-check --no-compile uv && [ -x .venv/bin/uv ]; then
+  if .venv/bin/pip install -q --disable-pip-version-check --no-compile uv >/dev/null 2>&1 && [ -x .venv/bin/uv ]; then
     .venv/bin/uv pip install -q --python .venv/bin/python -e "$spec"
   else
+    echo "uv could not be installed: installing the rest with pip"
     pip_quiet install -q --disable-pip-version-check --no-compile -e "$spec"
   fi
   # bytecode now, so that no later start compiles the libraries again (where the environment says
