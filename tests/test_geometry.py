@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 shapely = pytest.importorskip("shapely")
@@ -30,6 +30,12 @@ def _poly(box: torch.Tensor) -> Polygon:
     return Polygon(geometry.corners(box).numpy())
 
 
+# shapely's overlay in floating point can lose a polygon whose edges nearly coincide with the
+# other's (a box nested in a wider one with shared edges gave an empty intersection); snapping to
+# a 1e-12 grid makes the oracle robust at an area error far below the tests' tolerances
+GRID = 1e-12
+
+
 def test_corners_face_and_order():
     c = geometry.corners(torch.tensor([1.0, 2.0, 2.0, 1.0, 0.0], dtype=torch.float64))
     assert c.tolist() == [[0.0, 1.5], [2.0, 1.5], [2.0, 2.5], [0.0, 2.5]]
@@ -43,7 +49,7 @@ def test_box_intersection_matches_shapely_on_random_rotated_boxes():
     rng = np.random.default_rng(0)
     a, b = _boxes(rng, 3000), _boxes(rng, 3000)
     got = geometry.box_intersection_area(a, b).numpy()
-    ref = np.array([_poly(a[i]).intersection(_poly(b[i])).area for i in range(len(a))])
+    ref = np.array([_poly(a[i]).intersection(_poly(b[i]), grid_size=GRID).area for i in range(len(a))])
     assert np.abs(got - ref).max() < 1e-6
 
 
@@ -55,7 +61,7 @@ def test_box_intersection_exact_at_touching_and_coincident_edges():
     b[:500, 0] += (a[:500, 2] + b[:500, 2]) / 2  # side by side along x for theta=0 ...
     b[500:750, 2] *= 0.5  # nested, sharing an edge line
     got = geometry.box_intersection_area(a, b).numpy()
-    ref = np.array([_poly(a[i]).intersection(_poly(b[i])).area for i in range(1000)])
+    ref = np.array([_poly(a[i]).intersection(_poly(b[i]), grid_size=GRID).area for i in range(1000)])
     assert np.abs(got - ref).max() < 1e-6
     same = geometry.box_intersection_area(a, a)
     assert torch.allclose(same, a[:, 2] * a[:, 3], atol=1e-9)
@@ -79,7 +85,7 @@ def test_outside_area_of_l_shaped_room_matches_shapely():
     verts = torch.tensor([L_VERTS], dtype=torch.float64)
     got = geometry.box_outside_area(boxes[None], verts)[0].numpy()
     room = Polygon(L_VERTS)
-    ref = np.array([_poly(boxes[i]).difference(room).area for i in range(len(boxes))])
+    ref = np.array([_poly(boxes[i]).difference(room, grid_size=GRID).area for i in range(len(boxes))])
     assert np.abs(got - ref).max() < 1e-6
     # the box [1.5, 2.5]² around the notch's corner: a quarter lies in the cut-away part
     box = torch.tensor([[[2.0, 2.0, 1.0, 1.0, 0.0]]], dtype=torch.float64)
@@ -110,12 +116,15 @@ box_st = st.tuples(finite, finite, size, size, angle)
 
 @settings(max_examples=400, deadline=None)
 @given(box_st, box_st)
+# a box nested in a wider one along shared edges: shapely's unsnapped overlay said 0 here
+@example((0.0, -2.00001, 1.2782940057005199, 1.2782940057005199, -2.00001),
+         (0.0, -2.00001, 1.9408178894212593, 1.2782940057005199, -2.00001))
 def test_box_intersection_property(a, b):
     ta = torch.tensor(a, dtype=torch.float64)
     tb = torch.tensor(b, dtype=torch.float64)
     got = float(geometry.box_intersection_area(ta, tb))
     pa, pb = _poly(ta), _poly(tb)
-    ref = pa.intersection(pb).area if pa.is_valid and pb.is_valid else 0.0
+    ref = pa.intersection(pb, grid_size=GRID).area if pa.is_valid and pb.is_valid else 0.0
     assert got == pytest.approx(ref, abs=1e-6)
     assert got == pytest.approx(float(geometry.box_intersection_area(tb, ta)), abs=1e-9)
 
@@ -137,7 +146,7 @@ def l_rooms(draw):
 def test_outside_area_property(verts, box):
     tb = torch.tensor(box, dtype=torch.float64)
     got = float(geometry.box_outside_area(tb[None, None], torch.tensor([verts], dtype=torch.float64)))
-    ref = _poly(tb).difference(Polygon(verts)).area if _poly(tb).is_valid else 0.0
+    ref = _poly(tb).difference(Polygon(verts), grid_size=GRID).area if _poly(tb).is_valid else 0.0
     assert got == pytest.approx(ref, abs=1e-6)
 
 
@@ -191,7 +200,7 @@ def test_strip_formula_matches_shapely_and_clipping(verts):
     with torch.no_grad():
         got = geometry.box_polygon_intersection_area(boxes[None], tv)[0]
     room = Polygon(verts)
-    ref = np.array([_poly(b).intersection(room).area if _poly(b).is_valid else 0.0 for b in boxes])
+    ref = np.array([_poly(b).intersection(room, grid_size=GRID).area if _poly(b).is_valid else 0.0 for b in boxes])
     # float32's π/2 turns a box by 4e-8 rad from the axes: the areas differ by that much
     assert np.abs(got.numpy() - ref).max() < 1e-7
     assert torch.allclose(got, _clipped_inside(boxes[None], tv)[0], atol=1e-7)
