@@ -155,21 +155,26 @@ class _Group:
         return self.mask.any(-1)
 
 
+def members_first(member: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The indices of each row's members (``member`` (B, N) bool) first, in their order: indices
+    (B, K) and which of them are real (B, K), K the most any row has (at least 1). Slots past a
+    row's members point at index 0."""
+    B, N = member.shape
+    count = member.sum(1)
+    K = max(int(count.max()) if member.numel() else 0, 1)
+    # each member goes to its rank among them, the rest to a spare slot that is cut off
+    rank = torch.where(member, member.cumsum(1) - 1, K)
+    idx = torch.arange(N, device=member.device).expand(B, N)
+    order = torch.zeros(B, K + 1, dtype=torch.long, device=member.device).scatter_(1, rank, idx)[:, :K]
+    return order, torch.arange(K, device=member.device) < count.unsqueeze(1)
+
+
 def _group(batch: LayoutBatch, role: str | Sequence[str]) -> _Group:
     roles = [role] if isinstance(role, str) else list(role)
     table = torch.zeros_like(role_table(roles[0], batch.category.device))
     for r in roles:
         table |= role_table(r, batch.category.device)
-    member = table[batch.category] & batch.mask  # (B, N)
-    count = member.sum(1)
-    K = max(int(count.max()) if member.numel() else 0, 1)
-    # the members' indices to the front, in order: each goes to its rank among them, the rest to
-    # a spare slot that is cut off
-    B, N = member.shape
-    rank = torch.where(member, member.cumsum(1) - 1, K)
-    idx = torch.arange(N, device=member.device).expand(B, N)
-    order = torch.zeros(B, K + 1, dtype=torch.long, device=member.device).scatter_(1, rank, idx)[:, :K]
-    mask = torch.arange(K, device=member.device) < count.unsqueeze(1)
+    order, mask = members_first(table[batch.category] & batch.mask)
     boxes = torch.gather(batch.boxes, 1, order.unsqueeze(-1).expand(-1, -1, 5))
     return _Group(boxes[..., :2], facing(boxes[..., 4]), boxes, mask)
 

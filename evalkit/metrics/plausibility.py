@@ -87,14 +87,6 @@ def _room_side(batch: LayoutBatch) -> torch.Tensor:
     return torch.where(inside, 1.0, -1.0).to(b.dtype)
 
 
-def _subset(mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The objects of ``mask`` (B, N) first in each row, in their order: indices (B, K) and which
-    of them are real (B, K), K the most any row has (at least 1)."""
-    k = max(int(mask.sum(1).max()), 1) if mask.numel() else 1
-    order = torch.argsort((~mask).to(torch.int8), dim=1, stable=True)[:, :k]
-    return order, mask.gather(1, order)
-
-
 def _take(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """Rows ``idx`` (B, K) of ``x`` (B, N, ...)."""
     return x.gather(1, idx.reshape(*idx.shape, *([1] * (x.dim() - 2))).expand(*idx.shape, *x.shape[2:]))
@@ -113,7 +105,7 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     cat = batch.category
 
     # furniture a person walks into: footprints, and footprints grown by a person's radius
-    oi, ov = _subset(obstacle_mask(batch))
+    oi, ov = ergonomics.members_first(obstacle_mask(batch))
     ob = _take(boxes, oi)  # (B, Ko, 5)
     lx, ly = _local(pts, ob)  # (B, P, Ko)
     hw, hd = ob[:, None, :, 2] / 2, ob[:, None, :, 3] / 2
@@ -127,7 +119,7 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     # doors and windows, on the room side of their walls
     door_all = (cat == CATEGORY_ID["door"]) & batch.mask
     window_all = (cat == CATEGORY_ID["window"]) & batch.mask
-    di, dv = _subset(door_all | window_all)
+    di, dv = ergonomics.members_first(door_all | window_all)
     door = _take(door_all, di) & dv  # (B, Kd)
     window = _take(window_all, di) & dv
     opb = _take(boxes, di)
