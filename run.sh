@@ -55,7 +55,6 @@ ensure_venv() {
   echo "installing Python packages into .venv ($extras)"
   local spec="."; [ "$extras" = base ] || spec=".[$extras]"
   # torch first, pinned, by pip: the CPU build; an unpinned resolve could pull a multi-GB CUDA build.
-  # Byte-compiling is left to the end, where it runs on every core.
   pip_quiet install -q --disable-pip-version-check --no-compile torch==2.13.0
   # The rest through uv, which fetches and unpacks in parallel (a third of pip's time); pip where
   # uv cannot be had. torch, installed and satisfying the pin, is left as it is.
@@ -65,11 +64,14 @@ ensure_venv() {
     echo "uv could not be installed: installing the rest with pip"
     pip_quiet install -q --disable-pip-version-check --no-compile -e "$spec"
   fi
-  # bytecode now, so that no later start compiles the libraries again (where the environment says
-  # not to write it at import, every start would)
-  .venv/bin/python -m compileall -q -j 0 .venv/lib/python3*/site-packages >/dev/null || true
   echo "$want" > "$stamp"
 }
+
+# Bytecode is written as each module is first imported, so the first start compiles only what it
+# uses (about a fifth of site-packages) and every later start reads it back. Where the environment
+# says not to write bytecode, every start would compile torch again; compiling all of site-packages
+# at set-up instead took 42 s on two cores.
+unset PYTHONDONTWRITEBYTECODE
 
 if [ "$job" = demo ]; then
   ensure_apt ${APT_DEMO[@]+"${APT_DEMO[@]}"}
