@@ -114,5 +114,7 @@ def _figure(lay: Layout, b: int, rep, acc, corners, ergo: float, ergo_raw: float
     n_bad = len(offending)
     ax.set_title(f"{lay.id}\nergo {ergo:.2f}  (raw {ergo_raw:.2f})   collisions {n_bad}", fontsize=9)
     ax.tick_params(labelsize=7)
-    fig.tight_layout()
+    # fixed margins for the two-line title and the small tick labels: tight_layout measured every
+    # text of the figure, a quarter of a plan's time, to land within a few pixels of these
+    fig.subplots_adjust(left=0.08, right=0.98, bottom=0.05, top=0.92)
     return fig

@@ -19,11 +19,16 @@ GT_COLOR, OTHER_COLOR, ACCENT = "#444444", "#2f6db5", "#c0392b"
 
 
 def _save(fig, out_dir: Path, name: str) -> dict[str, str]:
+    """``name.png`` and ``name.pdf``, cropped to the same tight box. The box is found once (a draw
+    without rendering runs the layout engines first), not once per format: ``bbox_inches="tight"``
+    draws the figure an extra time for each file, about a third of a figure's cost."""
+    fig.draw_without_rendering()
+    box = fig.get_tightbbox(fig.canvas.get_renderer()).padded(plt.rcParams["savefig.pad_inches"])
     paths = {}
     for ext in ("png", "pdf"):
         path = out_dir / f"{name}.{ext}"
         with atomic_write(path, "wb") as fh:
-            fig.savefig(fh, format=ext, dpi=130, bbox_inches="tight")
+            fig.savefig(fh, format=ext, dpi=130, bbox_inches=box)
         paths[ext] = path.name
     plt.close(fig)
     return paths
