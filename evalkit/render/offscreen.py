@@ -262,11 +262,25 @@ def occluding_walls(eyes: np.ndarray, scene: Scene3D, samples: np.ndarray | None
     return np.any(crossing & (z_cross < scene.wall_height), axis=2)
 
 
+_LAST_ORBIT: tuple | None = None  # (scene, orbit, aspect, frames): the sizes of one scene share it
+
+
 def orbit_frames(scene: Scene3D, orbit: Orbit = Orbit(), aspect: float = 1.0) -> list[Frame]:
     """The orbit's cameras and, per frame, which walls are cut away: every wall that stands between
     the camera and some part of the room (:func:`occluding_walls`; for a convex room, the walls
     whose outer side faces the camera; in an L-shaped room also an inner corner's wall that hides
-    the far arm), so no wall ever hides the room."""
+    the far arm), so no wall ever hides the room. The last scene's frames are kept, so the second
+    size of a rendering takes them instead of working them out again."""
+    global _LAST_ORBIT
+    last = _LAST_ORBIT
+    if last is not None and last[0] is scene and last[1] == orbit and last[2] == aspect:
+        return list(last[3])
+    frames = _orbit_frames(scene, orbit, aspect)
+    _LAST_ORBIT = (scene, orbit, aspect, tuple(frames))
+    return frames
+
+
+def _orbit_frames(scene: Scene3D, orbit: Orbit, aspect: float) -> list[Frame]:
     cx, cy = scene.center
     target = np.array([cx, cy, 0.3 * scene.wall_height])
     el = math.radians(orbit.elevation)
@@ -385,6 +399,7 @@ class Renderer:
             raise EvalkitError(f"{EGL_HINT} ({_first_line(exc)})") from None
         self.color_only = _read_color_only(self._r)
         self._direct = _direct_draw(self._r)
+        self._floor: tuple[Scene3D, np.ndarray] | None = None  # the last scene's floor texture
 
     def close(self) -> None:
         if getattr(self, "_r", None) is not None:
@@ -413,7 +428,10 @@ class Renderer:
         shaded = style == "shaded"
         tex = None
         if shaded:
-            img = self.floor_texture(scene)
+            # the orbit and the top-down view of one scene at this size share one floor texture
+            if self._floor is None or self._floor[0] is not scene:
+                self._floor = (scene, self.floor_texture(scene))
+            img = self._floor[1]
             size = img.shape[0]
             img = np.concatenate([img, np.full((WHITE_BAND, size, 3), 255, np.uint8)])
             tex = pr.Texture(source=img, source_channels="RGB")
