@@ -8,10 +8,15 @@ moment it exists (a killed run then loses at most the items in flight).
 
 Per-process state that is expensive to build (a renderer, a loaded model) is kept with
 :func:`worker_state`, which works the same in local processes and on Dask workers.
+
+``evalkit pipeline`` runs its stages inside :func:`shared`: every stage that asks :func:`executor`
+for the same workers gets the one executor, so the worker processes start (and import torch) once
+per run instead of once per stage, and what they keep in :func:`worker_state` outlives a stage.
 """
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import sys
@@ -133,12 +138,24 @@ class Executor:
             out[i] = r
         return out
 
-    def _local(self, fn, items, bar) -> Iterator[tuple[int, Any]]:
+    def start(self) -> None:
+        """Start the local worker processes now (they otherwise start with the first work item);
+        returns at once, they import in the background."""
+        if self.kind == "local" and self._pool is None:
+            pool = self._local_pool()
+            for _ in range(self.workers):  # a task no idle worker can take starts a new process
+                pool.submit(_started)
+
+    def _local_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
             # spawn, not fork: forking a process that already runs torch's thread pools can deadlock.
             ctx = multiprocessing.get_context("spawn")
             self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx, initializer=_init_worker)
-        pending = {self._pool.submit(fn, item): i for i, item in enumerate(items)}
+        return self._pool
+
+    def _local(self, fn, items, bar) -> Iterator[tuple[int, Any]]:
+        pool = self._local_pool()
+        pending = {pool.submit(fn, item): i for i, item in enumerate(items)}
         try:
             while pending:
                 done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -167,6 +184,39 @@ class Executor:
         for fut in as_completed(futures):
             yield index[fut.key], fut.result()
             bar.update()
+
+
+_SHARED: list[Executor] = []
+
+
+@contextlib.contextmanager
+def shared(workers: int, scheduler: str | None = None) -> Iterator[Executor]:
+    """Within this block, :func:`executor` with these ``workers`` (and ``scheduler``) hands out this
+    one executor instead of a fresh one; it closes when the block ends. Its local workers start
+    at once, so their start-up overlaps whatever the caller does before the first work item."""
+    with Executor(workers, scheduler) as ex:
+        ex.start()
+        _SHARED.append(ex)
+        try:
+            yield ex
+        finally:
+            _SHARED.remove(ex)
+
+
+@contextlib.contextmanager
+def executor(workers: int = 1, scheduler: str | None = None) -> Iterator[Executor]:
+    """The executor a stage runs its work on: the :func:`shared` one of these ``workers`` if there is
+    one (left open for the next stage), else a new one, closed when the block ends."""
+    for ex in reversed(_SHARED):
+        if ex.workers == workers and ex.scheduler == scheduler:
+            yield ex
+            return
+    with Executor(workers, scheduler) as ex:
+        yield ex
+
+
+def _started() -> bool:
+    return True
 
 
 def _init_worker() -> None:

@@ -11,6 +11,7 @@ what runs: ``render = true|false``, ``metrics = true|false``, ``study = "simulat
 from __future__ import annotations
 
 import argparse
+import contextlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -96,23 +97,27 @@ def run_pipeline(config: str | Path, *, folder: str | Path | None = None, worker
                  force: bool = False) -> RunFolder:  # fmt: skip
     from evalkit.cli import main as cli_main
     from evalkit.config import load_config
+    from evalkit.executor import shared
 
     cfg = load_config(config, folder=folder)  # checks the whole config before any stage starts
     settings = read_section(cfg.path, "pipeline")
     run = RunFolder(cfg.folder)
     stages = stages_for(Path(cfg.path), run, settings, workers)
     t_all = time.perf_counter()
-    for i, stage in enumerate(stages, start=1):
-        head = f"[{i}/{len(stages)}] {stage.name}"
-        if not force and not stage.always and up_to_date(stage.inputs(run), stage.outputs(run)):
-            print(f"{head}: up to date", flush=True)
-            continue
-        print(f"{head} ...", flush=True)
-        t0 = time.perf_counter()
-        code = cli_main(stage.argv(run))
-        if code != 0:
-            raise EvalkitError(f"pipeline stopped: stage {stage.name!r} failed (exit status {code})")
-        print(f"{head}: done in {time.perf_counter() - t0:.1f} s", flush=True)
+    # one set of worker processes for every parallel stage: they start (and import torch, load each
+    # checkpoint) once per run, not once per stage
+    with shared(workers or cfg.workers) if (workers or cfg.workers) > 1 else contextlib.nullcontext():
+        for i, stage in enumerate(stages, start=1):
+            head = f"[{i}/{len(stages)}] {stage.name}"
+            if not force and not stage.always and up_to_date(stage.inputs(run), stage.outputs(run)):
+                print(f"{head}: up to date", flush=True)
+                continue
+            print(f"{head} ...", flush=True)
+            t0 = time.perf_counter()
+            code = cli_main(stage.argv(run))
+            if code != 0:
+                raise EvalkitError(f"pipeline stopped: stage {stage.name!r} failed (exit status {code})")
+            print(f"{head}: done in {time.perf_counter() - t0:.1f} s", flush=True)
     print(f"pipeline finished in {time.perf_counter() - t_all:.1f} s")
     print(f"report: {(run.report_dir / 'index.html').resolve()}")
     return run

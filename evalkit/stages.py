@@ -172,11 +172,12 @@ def generate(config_path: str | Path, *, folder: str | Path | None = None, worke
              scheduler: str | None = None, progress: bool = True) -> RunFolder:  # fmt: skip
     """Run the generate stage of a configuration (resuming whatever a previous run left)."""
     from evalkit.config import load_config
-    from evalkit.executor import Executor
+    from evalkit.executor import executor as executor_for
 
     cfg = load_config(config_path, folder=folder)
-    with Executor(workers or cfg.workers, scheduler) as executor:
-        return _generate(cfg, executor, progress)
+    with executor_for(workers or cfg.workers, scheduler) as ex:
+        ex.start()  # the workers import while the samplers are built here
+        return _generate(cfg, ex, progress)
 
 
 def _generate(cfg, executor, progress: bool) -> RunFolder:
@@ -241,22 +242,34 @@ def _generate(cfg, executor, progress: bool) -> RunFolder:
                             "not_in_sets": [s.name for s in cfg.sources if not s.in_sets]}  # fmt: skip
     write_manifest(run, manifest)
 
+    # Every source's work items in one queue: the workers stay busy across sources instead of
+    # waiting, source after source, for the slowest item of each.
+    jobs: list[_Job] = []
+    done_before = 0
     for src, opts, seed in specs:
         todo = [c for c in conditions if not run.layouts_path(src.name, c.id).exists()]
-        jobs = [
+        jobs += [
             _Job(src.name, src.sampler, opts, cfg.data, tuple(todo[i : i + cfg.batch]), cfg.variations, seed,
                  tuple(str(run.layouts_path(src.name, c.id)) for c in todo[i : i + cfg.batch]))
             for i in range(0, len(todo), cfg.batch)
         ]  # fmt: skip
-        done = len(conditions) - len(todo)
-        desc = f"generate {src.name}" + (f" ({done} done before)" if done else "")
-        t0 = time.perf_counter()
-        n_layouts = 0
-        for _, stats in executor.imap(_generate_job, jobs, desc=desc, progress=progress):
-            n_layouts += stats["layouts"]
-        if jobs:
-            log_event(run, "generate", source=src.name, layouts=n_layouts, seconds=round(time.perf_counter() - t0, 3),
-                      executor=executor.kind, workers=executor.workers)  # fmt: skip
+        done_before += len(conditions) - len(todo)
+    names = sorted({job.source for job in jobs})
+    desc = f"generate {names[0] if len(names) == 1 else f'{len(names)} sources'}"
+    desc += f" ({done_before} files done before)" if done_before else ""
+    left = {src.name: 0 for src, _, _ in specs}
+    for job in jobs:
+        left[job.source] += 1
+    per_source = {name: [0, 0.0] for name in left}  # layouts, sampling seconds
+    for _, stats in executor.imap(_generate_job, jobs, desc=desc, progress=progress):
+        name = stats["source"]
+        per_source[name][0] += stats["layouts"]
+        per_source[name][1] += stats["seconds"]
+        left[name] -= 1
+        if not left[name]:  # the source's last item: its sampling time, summed over its items
+            log_event(run, "generate", source=name, layouts=per_source[name][0],
+                      seconds=round(per_source[name][1], 3), executor=executor.kind,
+                      workers=executor.workers)  # fmt: skip
     manifest["generate"]["complete"] = True
     write_manifest(run, manifest)
     return run
@@ -412,7 +425,7 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
     import pandas as pd
 
     from evalkit import scoring
-    from evalkit.executor import Executor
+    from evalkit.executor import executor
 
     run = RunFolder(run_dir)
     run.require(run.layouts_dir, "generate")
@@ -422,7 +435,7 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
     remove_leftovers(run.root, recursive=False, names=("scores.csv",))
     chunks = [files[i : i + 16] for i in range(0, len(files), 16)]
     rows: list[dict] = []
-    with Executor(workers, scheduler) as ex:
+    with executor(workers, scheduler) as ex:
         for _, part in ex.imap(_score_files, chunks, desc="score", progress=progress):
             rows.extend(part)
     cols = ["id", "source", "floor_plan_id", "variation", *scoring.COLUMNS[1:], "gave_up"]

@@ -51,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_render(args: argparse.Namespace) -> int:
-    from evalkit.executor import Executor
+    from evalkit.executor import executor as executor_for
     from evalkit.io import remove_leftovers
     from evalkit.render import batch
     from evalkit.run import RunFolder
@@ -97,11 +97,11 @@ def cmd_render(args: argparse.Namespace) -> int:
     else:
         plan = batch.plan_layouts_file(target, out_dir)
     remove_leftovers(out_dir)  # what a killed render left half-written
-    executor = Executor(workers=args.workers, scheduler=args.scheduler)
-    items = batch.items_for(plan, options, force=args.force, workers=executor.workers if not args.scheduler else 1)
-    if executor.kind == "inline" and batch.needs_gl(options) and any(batch.pending(item) for item in items):
-        _check_gl(options)
-    summary = batch.run_items(items, executor, progress=not args.quiet)
+    with executor_for(args.workers, args.scheduler) as executor:
+        items = batch.items_for(plan, options, force=args.force, workers=executor.workers if not args.scheduler else 1)
+        if executor.kind == "inline" and batch.needs_gl(options) and any(batch.pending(item) for item in items):
+            _check_gl(options)
+        summary = batch.run_items(items, executor, progress=not args.quiet)
     per = sum(summary.per_layout) / len(summary.per_layout) if summary.per_layout else 0.0
     print(f"rendered {summary.rendered} layouts ({summary.files} files, {per:.2f} s each), "
           f"{summary.skipped} already done, into {out_dir} in {summary.seconds:.1f} s")  # fmt: skip
