@@ -16,6 +16,7 @@ the renderer waits on its encoder), so together they end sooner than one after t
 from __future__ import annotations
 
 import argparse
+import contextlib
 import subprocess
 import sys
 import time
@@ -104,37 +105,42 @@ def run_pipeline(config: str | Path, *, folder: str | Path | None = None, worker
                  force: bool = False) -> RunFolder:  # fmt: skip
     from evalkit.cli import main as cli_main
     from evalkit.config import load_config
+    from evalkit.executor import shared
 
     cfg = load_config(config, folder=folder)  # checks the whole config before any stage starts
     settings = read_section(cfg.path, "pipeline")
     run = RunFolder(cfg.folder)
     stages = stages_for(Path(cfg.path), run, settings, workers)
     t_all = time.perf_counter()
-    background: list[_Beside] = []
-    try:
-        for i, stage in enumerate(stages, start=1):
-            head = f"[{i}/{len(stages)}] {stage.name}"
-            if stage.name == "report":
-                for b in background:
-                    b.wait()
-                background = []
-            if not force and not stage.always and up_to_date(stage.inputs(run), stage.outputs(run)):
-                print(f"{head}: up to date", flush=True)
-                continue
-            if stage.beside and stages[i].name != "report":
-                background.append(_Beside(head, stage, run))
-                continue
-            print(f"{head} ...", flush=True)
-            t0 = time.perf_counter()
-            code = cli_main(stage.argv(run))
-            if code != 0:
-                raise EvalkitError(f"pipeline stopped: stage {stage.name!r} failed (exit status {code})")
-            print(f"{head}: done in {time.perf_counter() - t0:.1f} s", flush=True)
-        for b in background:
-            b.wait()
-    finally:
-        for b in background:  # a stage failed, or the run was interrupted: stop the ones beside it
-            b.stop()
+    # one set of worker processes for every parallel stage: they start (and import torch, load each
+    # checkpoint) once per run, not once per stage (the stage beside the others runs in its own process)
+    pool = shared(workers or cfg.workers) if (workers or cfg.workers) > 1 else contextlib.nullcontext()
+    with pool:
+        background: list[_Beside] = []
+        try:
+            for i, stage in enumerate(stages, start=1):
+                head = f"[{i}/{len(stages)}] {stage.name}"
+                if stage.name == "report":
+                    for b in background:
+                        b.wait()
+                    background = []
+                if not force and not stage.always and up_to_date(stage.inputs(run), stage.outputs(run)):
+                    print(f"{head}: up to date", flush=True)
+                    continue
+                if stage.beside and stages[i].name != "report":
+                    background.append(_Beside(head, stage, run))
+                    continue
+                print(f"{head} ...", flush=True)
+                t0 = time.perf_counter()
+                code = cli_main(stage.argv(run))
+                if code != 0:
+                    raise EvalkitError(f"pipeline stopped: stage {stage.name!r} failed (exit status {code})")
+                print(f"{head}: done in {time.perf_counter() - t0:.1f} s", flush=True)
+            for b in background:
+                b.wait()
+        finally:
+            for b in background:  # a stage failed, or the run was interrupted: stop the ones beside it
+                b.stop()
     print(f"pipeline finished in {time.perf_counter() - t_all:.1f} s")
     print(f"report: {(run.report_dir / 'index.html').resolve()}")
     return run
