@@ -1,14 +1,14 @@
 """``evalkit pipeline CONFIG``: every stage in order, each skipped when it is up to date.
 
-generate → filter → score → metrics → render → study build → study answers (simulate, or collect from
+generate → metrics → filter → score → render → study build → study answers (simulate, or collect from
 Mechanical Turk, or export the local server's) → study analyze → report.
 
 A stage is up to date when its outputs exist and are newer than its inputs (as ``make`` decides);
 ``generate`` and ``render`` resume by themselves, file by file. The ``[pipeline]`` section chooses
 what runs: ``render = true|false``, ``metrics = true|false``, ``study = "simulate" | "collect" | "local" | "none"``.
 
-The metrics stage needs nothing that render and the study make, and they need nothing of it: it
-runs beside them, in a process of its own with its output in ``RUN/metrics/log.txt``, and the
+The metrics stage reads only the layouts, and no stage but the report reads what it makes: it
+starts once generation ends and runs beside filter, score, render and the study, in a process of its own with its output in ``RUN/metrics/log.txt``, and the
 report waits for it. Each leaves a core idle at times (the scene classifier trains on one thread,
 the renderer waits on its encoder), so together they end sooner than one after the other.
 """
@@ -66,15 +66,18 @@ def stages_for(config: Path, run: RunFolder, settings: dict, workers: int | None
     out = [
         Stage("generate", lambda r: ["generate", str(config), "--out", str(r.root), *w],
               lambda r: [config], lambda r: [r.manifest_path], always=True),
+    ]  # fmt: skip
+    if settings["metrics"]:
+        # it reads only the layouts: it starts beside filter and score, not after them
+        out.append(Stage("metrics", lambda r: ["metrics", str(r.root)],
+                         lambda r: [*_files(r.layouts_dir, pattern="*.jsonl"), r.config_path],
+                         lambda r: [r.root / "metrics.csv"], beside=True))  # fmt: skip
+    out += [
         Stage("filter", lambda r: ["filter", str(r.root)], lambda r: _files(r.layouts_dir, pattern="*.jsonl"),
               lambda r: [r.sets_csv]),
         Stage("score", lambda r: ["score", str(r.root), *w], lambda r: _files(r.layouts_dir, pattern="*.jsonl"),
               lambda r: [r.scores_csv]),
     ]  # fmt: skip
-    if settings["metrics"]:
-        out.append(Stage("metrics", lambda r: ["metrics", str(r.root)],
-                         lambda r: [*_files(r.layouts_dir, pattern="*.jsonl"), r.config_path],
-                         lambda r: [r.root / "metrics.csv"], beside=True))  # fmt: skip
     if settings["render"]:
         out.append(Stage("render", lambda r: ["render", str(r.root), *w], lambda r: [r.sets_csv],
                          lambda r: [r.renders_dir], always=True))  # fmt: skip

@@ -15,10 +15,11 @@ def test_metrics_runs_beside_render_and_the_study_and_inline_when_the_report_is_
     run = RunFolder(tmp_path / "run")
     every = stages_for(tmp_path / "c.toml", run, {"render": True, "metrics": True, "study": "simulate"}, None)
     names = [s.name for s in every]
+    assert names.index("generate") < names.index("metrics") < names.index("filter")  # it reads only the layouts
     assert names.index("metrics") < names.index("render") < names.index("report")
     assert [s.name for s in every if s.beside] == ["metrics"]
     alone = stages_for(tmp_path / "c.toml", run, {"render": False, "metrics": True, "study": "none"}, None)
-    assert [s.name for s in alone] == ["generate", "filter", "score", "metrics", "report"]  # nothing to run beside
+    assert [s.name for s in alone] == ["generate", "metrics", "filter", "score", "report"]
 
 
 def test_a_stage_beside_that_fails_stops_the_pipeline_with_its_log_line(tmp_path):
