@@ -281,6 +281,40 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
         layouts[s] = spread_subset(lays, opts.layouts, opts.seed)
     rows: list[dict] = []
     times: dict[str, float] = {}
+    images = Images(run, opts.image_size)
+    # the scene classifiers train in processes of their own from the start, beside the plausibility
+    # and Inception work here: started after them, they were the stage's last minute, each process
+    # paying its start-up (torch, the first convolutions) while the other core waited
+    sca_jobs = _start_sca(run, layouts, images, opts) if "sca" in want else None
+    try:
+        rows += _main_metrics(run, sources, layouts, images, opts, inception, want, progress, times)
+        t0 = time.perf_counter()
+        if sca_jobs is not None:
+            rows.extend(sca_jobs.finish(progress))
+        times["sca, waited for after the rest"] = time.perf_counter() - t0
+    finally:
+        if sca_jobs is not None:
+            sca_jobs.close()
+
+    order = {m: i for i, m in enumerate((*METRICS, "access_reachable"))}
+    table = pd.DataFrame(rows, columns=COLUMNS)
+    table["_s"] = table["source"].map({s: i for i, s in enumerate(sources)})
+    table["_m"] = table["metric"].map(order)
+    table = table.sort_values(["_m", "_s"], kind="stable").drop(columns=["_s", "_m"]).reset_index(drop=True)
+    with atomic_write(metrics_csv(run)) as fh:
+        table.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
+    if progress:
+        print(format_table(table))
+        parts = ", ".join(f"{k} {v:.1f} s" for k, v in times.items())
+        total = time.perf_counter() - t_all
+        print(f"wrote {metrics_csv(run)} ({images.written} new images) in {total:.1f} s ({parts})")
+    return table
+
+
+def _main_metrics(run, sources, layouts, images, opts: MetricsOptions, inception, want, progress,
+                  times: dict[str, float]) -> list[dict]:  # fmt: skip
+    """Plausibility, category KL, FID and KID: the rows, and the time of each part in ``times``."""
+    rows: list[dict] = []
     t0 = time.perf_counter()
 
     # plausibility, per layout
@@ -311,29 +345,11 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
         groups = {s: [_floor_plan(x) for x in layouts[s]] for s in sources}
         rows.extend(category_kl_rows(counts, groups, opts))
 
-    images = Images(run, opts.image_size)
     t0 = time.perf_counter()
     if want & {"fid", "fid_excess", "fid_inf", "kid"}:
         rows.extend(_fid_kid(run, layouts, images, opts, inception, want, progress))
     times["fid/kid"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    if "sca" in want:
-        rows.extend(_sca(run, layouts, images, opts, progress))
-    times["sca"] = time.perf_counter() - t0
-
-    order = {m: i for i, m in enumerate((*METRICS, "access_reachable"))}
-    table = pd.DataFrame(rows, columns=COLUMNS)
-    table["_s"] = table["source"].map({s: i for i, s in enumerate(sources)})
-    table["_m"] = table["metric"].map(order)
-    table = table.sort_values(["_m", "_s"], kind="stable").drop(columns=["_s", "_m"]).reset_index(drop=True)
-    with atomic_write(metrics_csv(run)) as fh:
-        table.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
-    if progress:
-        print(format_table(table))
-        parts = ", ".join(f"{k} {v:.1f} s" for k, v in times.items())
-        total = time.perf_counter() - t_all
-        print(f"wrote {metrics_csv(run)} ({images.written} new images) in {total:.1f} s ({parts})")
-    return table
+    return rows
 
 
 def _fid_kid(run, layouts, images: Images, opts: MetricsOptions, inception, want, progress) -> list[dict]:
@@ -404,7 +420,38 @@ def _halved_rows(x: np.ndarray, groups: list[str], want, rng: np.random.Generato
     return [_row(GROUND_TRUTH, m, *_percentile_row(v), len(x)) for m, v in vals.items() if m in want]
 
 
-def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[dict]:
+class _SCAJobs:
+    """The sources' SCA, started: the rows of sources with too few floor plans, the saved results
+    that still hold, and the classifiers training; ``finish`` waits for them and gives the rows."""
+
+    def __init__(self, rows: list[dict], results: dict, jobs: _Classifiers, order: list[str]):
+        self.rows, self.results, self.jobs, self.order = rows, results, jobs, order
+
+    def finish(self, progress: bool) -> list[dict]:
+        rows, results = list(self.rows), dict(self.results)
+        for s, key, saved, n_real, r, seconds in self.jobs.results():
+            result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds,
+                      "n": r.n, "real": n_real}  # fmt: skip
+            with atomic_write(saved) as fh:
+                json.dump(result, fh, indent=2)
+            results[s] = result
+            if progress:
+                print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds ({r.n} generated, {n_real} real "
+                      f"images) in {seconds:.1f} s", flush=True)  # fmt: skip
+        for s, result in results.items():
+            if result is None:  # too few floor plans: its NaN row is in already
+                continue
+            rows.append(_row(s, "sca", result["accuracy"], result["low"], result["high"], result["n"]))
+        order = {s: i for i, s in enumerate(self.order)}
+        return sorted(rows, key=lambda r: order[r["source"]])
+
+    def close(self) -> None:
+        self.jobs.close()
+
+
+def _start_sca(run, layouts, images: Images, opts: MetricsOptions) -> _SCAJobs:
+    """Draw each source's SCA images and hand its classifier to :class:`_Classifiers` (a saved
+    result with the same inputs is kept instead)."""
     from evalkit.metrics import sca
 
     gt_by_fp = {_floor_plan(x): x for x in layouts[GROUND_TRUTH]}
@@ -446,21 +493,7 @@ def _sca(run, layouts, images: Images, opts: MetricsOptions, progress) -> list[d
             jobs.submit((s, key, saved, len(real)), (topdown.colorize(index), [_floor_plan(x) for x in sub],
                                                      topdown.colorize(real_index), [_floor_plan(x) for x in real]))
         results[s] = result
-    for s, key, saved, n_real, r, seconds in jobs.results():
-        result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n,
-                  "real": n_real}  # fmt: skip
-        with atomic_write(saved) as fh:
-            json.dump(result, fh, indent=2)
-        results[s] = result
-        if progress:
-            print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds ({r.n} generated, {n_real} real "
-                  f"images) in {seconds:.1f} s", flush=True)  # fmt: skip
-    for s, result in results.items():
-        if result is None:  # too few floor plans: its NaN row is in already
-            continue
-        rows.append(_row(s, "sca", result["accuracy"], result["low"], result["high"], result["n"]))
-    order = {s: i for i, s in enumerate(subs)}
-    return sorted(rows, key=lambda r: order[r["source"]])
+    return _SCAJobs(rows, results, jobs, list(subs))
 
 
 def _one_classifier(args: tuple, opts: MetricsOptions):
@@ -504,8 +537,12 @@ class _Classifiers:
             for head, job in self.items:
                 yield (*head, *(job.result() if self.pool is not None else _one_classifier(job, self.opts)))
         finally:
-            if self.pool is not None:
-                self.pool.shutdown(cancel_futures=True)
+            self.close()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+            self.pool = None
 
 
 def _train_classifiers(todo: list, opts: MetricsOptions):
