@@ -56,6 +56,9 @@ ensure_venv() {
   local spec="."; [ "$extras" = base ] || spec=".[$extras]"
   # torch first, pinned, by pip: the CPU build; an unpinned resolve could pull a multi-GB CUDA build.
   pip_quiet install -q --disable-pip-version-check --no-compile torch==2.13.0
+  # torch's own modules compile to bytecode (see below) while the rest installs: 15 s of one core
+  .venv/bin/python -c "import torch" >/dev/null 2>&1 &
+  local warm=$!
   # The rest through uv, which fetches and unpacks in parallel (a third of pip's time); pip where
   # uv cannot be had. torch, installed and satisfying the pin, is left as it is.
   if .venv/bin/pip install -q --disable-pip-version-check --no-compile uv >/dev/null 2>&1 && [ -x .venv/bin/uv ]; then
@@ -64,6 +67,7 @@ ensure_venv() {
     echo "uv could not be installed: installing the rest with pip"
     pip_quiet install -q --disable-pip-version-check --no-compile -e "$spec"
   fi
+  wait "$warm" || true
   echo "$want" > "$stamp"
 }
 
