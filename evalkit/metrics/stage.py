@@ -283,15 +283,15 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
     times: dict[str, float] = {}
     images = Images(run, opts.image_size)
     # the scene classifiers train in processes of their own from the start, beside the plausibility
-    # and Inception work here: started after them, they were the stage's last minute, each process
-    # paying its start-up (torch, the first convolutions) while the other core waited
+    # and Inception work here: started after them, they were the stage's last 45 s on the demo, the
+    # first classifier of each process (oneDNN's first convolutions) three times the later ones
     sca_jobs = _start_sca(run, layouts, images, opts) if "sca" in want else None
     try:
         rows += _main_metrics(run, sources, layouts, images, opts, inception, want, progress, times)
         t0 = time.perf_counter()
         if sca_jobs is not None:
             rows.extend(sca_jobs.finish(progress))
-        times["sca, waited for after the rest"] = time.perf_counter() - t0
+        times["sca beyond them"] = time.perf_counter() - t0
     finally:
         if sca_jobs is not None:
             sca_jobs.close()
