@@ -101,7 +101,7 @@ def optimized(model: torch.jit.ScriptModule, dev: torch.device) -> torch.jit.Scr
     """The network frozen (weights inlined as constants) and, on the CPU, through TorchScript's
     inference passes (``torch.jit.optimize_for_inference``), with features equal to the plain
     network's within float error (tests/metrics/test_inception.py); benchmarks/metrics.py measures
-    the two side by side (1.3x once; about even with today's torch here, 0.90-1.07x, for 0.4 s at
+    the two side by side (1.3x once; about even with today's torch here, 0.90-1.02x, for 0.4 s at
     load). The plain network where a pass does not apply."""
     try:
         with torch.no_grad(), warnings.catch_warnings():  # TorchScript's deprecation notices say nothing to a user
