@@ -430,11 +430,7 @@ class _SCAJobs:
     def finish(self, progress: bool) -> list[dict]:
         rows, results = list(self.rows), dict(self.results)
         for s, key, saved, n_real, r, seconds in self.jobs.results():
-            result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds,
-                      "n": r.n, "real": n_real}  # fmt: skip
-            with atomic_write(saved) as fh:
-                json.dump(result, fh, indent=2)
-            results[s] = result
+            results[s] = _save_sca(key, saved, n_real, r)
             if progress:
                 print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds ({r.n} generated, {n_real} real "
                       f"images) in {seconds:.1f} s", flush=True)  # fmt: skip
@@ -447,6 +443,15 @@ class _SCAJobs:
 
     def close(self) -> None:
         self.jobs.close()
+
+
+def _save_sca(key: str, saved: Path, n_real: int, r) -> dict:
+    """Write one source's SCA result (``sca/<source>.json``) and return it."""
+    result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n,
+              "real": n_real}  # fmt: skip
+    with atomic_write(saved) as fh:
+        json.dump(result, fh, indent=2)
+    return result
 
 
 def _start_sca(run, layouts, images: Images, opts: MetricsOptions) -> _SCAJobs:
@@ -528,7 +533,17 @@ class _Classifiers:
                 from evalkit.executor import process_pool
 
                 self.pool = process_pool(self.workers)
-            self.items.append((head, self.pool.submit(_one_classifier, args, self.opts)))
+            future = self.pool.submit(_one_classifier, args, self.opts)
+            # saved the moment it is trained, so a run killed before the rest of the stage ends
+            # keeps it (``finish`` writes the same bytes again)
+            source, key, saved, n_real = head
+
+            def keep(f, key=key, saved=saved, n_real=n_real):
+                if not f.cancelled() and f.exception() is None:
+                    _save_sca(key, saved, n_real, f.result()[0])
+
+            future.add_done_callback(keep)
+            self.items.append((head, future))
         else:
             self.items.append((head, args))
 

@@ -60,17 +60,24 @@ def test_the_gpu_is_chosen_where_present_and_the_data_goes_to_the_chosen_device(
     assert seen == [(torch.device("cpu"), torch.device("cpu"))]
 
 
-def test_classifiers_trained_two_at_a_time_give_what_one_after_another_gives(monkeypatch):
+def test_classifiers_trained_two_at_a_time_give_what_one_after_another_gives(monkeypatch, tmp_path):
     # the metrics stage trains the sources' classifiers in two spawned processes on the CPU
+    import json
+
     from evalkit.metrics import stage
     from evalkit.metrics.options import MetricsOptions
 
     rng = np.random.default_rng(2)
     groups = [f"fp{i // 2}" for i in range(20)]
     real = images(20, 0, rng)
-    todo = [(f"s{k}", f"key{k}", None, 20, (images(20, 30 * k, rng), groups, real, groups)) for k in range(3)]
+    todo = [(f"s{k}", f"key{k}", tmp_path / f"s{k}.json", 20, (images(20, 30 * k, rng), groups, real, groups))
+            for k in range(3)]  # fmt: skip
     opts = MetricsOptions(sca_epochs=2, sca_image_size=16)
     together = {t[0]: t[4].folds for t in stage._train_classifiers(todo, opts)}
+    # each result was saved as its process finished it, before anyone asked for it
+    saved = {f"s{k}": json.loads((tmp_path / f"s{k}.json").read_text()) for k in range(3)}
+    assert {s: r["folds"] for s, r in saved.items()} == together
+    assert [saved[f"s{k}"]["key"] for k in range(3)] == ["key0", "key1", "key2"]
     monkeypatch.setattr("os.cpu_count", lambda: 1)  # one core: one after another, here
     alone = {t[0]: t[4].folds for t in stage._train_classifiers(todo, opts)}
     assert together == alone and list(together) == ["s0", "s1", "s2"]
