@@ -8,9 +8,10 @@ A stage is up to date when its outputs exist and are newer than its inputs (as `
 what runs: ``render = true|false``, ``metrics = true|false``, ``study = "simulate" | "collect" | "local" | "none"``.
 
 The metrics stage reads only the layouts, and no stage but the report reads what it makes: it
-starts once generation ends and runs beside filter, score, render and the study, in a process of its own with its output in ``RUN/metrics/log.txt``, and the
-report waits for it. Each leaves a core idle at times (the scene classifier trains on one thread,
-the renderer waits on its encoder), so together they end sooner than one after the other.
+starts once generation ends and runs beside filter, score, render and the study, in a process of
+its own with its output in ``RUN/metrics/log.txt``, and the report waits for it. Each leaves a
+core idle at times (the renderer waits on its encoder), so together they end sooner than one after
+the other.
 """
 
 from __future__ import annotations
