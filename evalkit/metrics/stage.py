@@ -288,10 +288,10 @@ def metrics_run(run_dir: str | Path, *, inception: str | Path | None = None, pro
     sca_jobs = _start_sca(run, layouts, images, opts) if "sca" in want else None
     try:
         rows += _main_metrics(run, sources, layouts, images, opts, inception, want, progress, times)
-        t0 = time.perf_counter()
         if sca_jobs is not None:
+            t0 = time.perf_counter()
             rows.extend(sca_jobs.finish(progress))
-        times["sca beyond them"] = time.perf_counter() - t0
+            times["sca beyond them"] = time.perf_counter() - t0
     finally:
         if sca_jobs is not None:
             sca_jobs.close()
@@ -429,8 +429,8 @@ class _SCAJobs:
 
     def finish(self, progress: bool) -> list[dict]:
         rows, results = list(self.rows), dict(self.results)
-        for s, key, saved, n_real, r, seconds in self.jobs.results():
-            results[s] = _save_sca(key, saved, n_real, r)
+        for s, key, _, n_real, r, seconds in self.jobs.results():  # each written as it was trained
+            results[s] = _sca_result(key, n_real, r)
             if progress:
                 print(f"  sca {s}: {r.accuracy:.3f} over {len(r.folds)} folds ({r.n} generated, {n_real} real "
                       f"images) in {seconds:.1f} s", flush=True)  # fmt: skip
@@ -445,13 +445,17 @@ class _SCAJobs:
         self.jobs.close()
 
 
-def _save_sca(key: str, saved: Path, n_real: int, r) -> dict:
-    """Write one source's SCA result (``sca/<source>.json``) and return it."""
-    result = {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n,
-              "real": n_real}  # fmt: skip
+def _sca_result(key: str, n_real: int, r) -> dict:
+    """One source's SCA result as ``sca/<source>.json`` holds it."""
+    return {"key": key, "accuracy": r.accuracy, "low": r.low, "high": r.high, "folds": r.folds, "n": r.n,
+            "real": n_real}  # fmt: skip
+
+
+def _save_sca(head: tuple, r) -> None:
+    """Write the result ``r`` of the classifier ``head`` (``(source, key, saved, n_real)``)."""
+    _, key, saved, n_real = head
     with atomic_write(saved) as fh:
-        json.dump(result, fh, indent=2)
-    return result
+        json.dump(_sca_result(key, n_real, r), fh, indent=2)
 
 
 def _start_sca(run, layouts, images: Images, opts: MetricsOptions) -> _SCAJobs:
@@ -517,7 +521,8 @@ class _Classifiers:
     Each trains on one thread (the same sums in the same order on every machine), so on the CPU
     two of them train at once, one per core, in spawned processes, starting while the next
     source's images are drawn; the results are those of one after another. On the GPU, or on one
-    core, they train here in turn."""
+    core, they train here in turn. Each result is written to its ``saved`` file as soon as it is
+    trained."""
 
     def __init__(self, opts: MetricsOptions, most: int):
         from evalkit.metrics import sca
@@ -534,13 +539,10 @@ class _Classifiers:
 
                 self.pool = process_pool(self.workers)
             future = self.pool.submit(_one_classifier, args, self.opts)
-            # saved the moment it is trained, so a run killed before the rest of the stage ends
-            # keeps it (``finish`` writes the same bytes again)
-            source, key, saved, n_real = head
 
-            def keep(f, key=key, saved=saved, n_real=n_real):
+            def keep(f, head=head):  # saved the moment it is trained: a run killed later keeps it
                 if not f.cancelled() and f.exception() is None:
-                    _save_sca(key, saved, n_real, f.result()[0])
+                    _save_sca(head, f.result()[0])
 
             future.add_done_callback(keep)
             self.items.append((head, future))
@@ -550,7 +552,12 @@ class _Classifiers:
     def results(self):
         try:
             for head, job in self.items:
-                yield (*head, *(job.result() if self.pool is not None else _one_classifier(job, self.opts)))
+                if self.pool is not None:
+                    yield (*head, *job.result())
+                else:
+                    r, seconds = _one_classifier(job, self.opts)
+                    _save_sca(head, r)
+                    yield (*head, r, seconds)
         finally:
             self.close()
 
