@@ -40,7 +40,7 @@ train_rooms = 500
 [generate]
 variations = {variations}
 workers = {workers}
-batch = 12
+batch = {batch}
 
 [sources.layoutenhancer-full]
 sampler = "layoutenhancer"
@@ -125,12 +125,13 @@ def main() -> None:
     ap.add_argument("--sets", type=int, default=50)
     ap.add_argument("--sizes", default="256, 512")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--batch", type=int, default=48, help="[generate] batch: floor plans per work item")
     args = ap.parse_args()
     checkouts = [c.resolve() for c in (args.checkout or [Path(__file__).resolve().parent.parent])]
     config = CONFIG.format(rooms=args.rooms, variations=args.variations, sets=args.sets, sizes=args.sizes,
-                           workers=args.workers)  # fmt: skip
+                           workers=args.workers, batch=args.batch)  # fmt: skip
     print(f"{args.rooms} floor plans x {args.variations} variations, 7 sources, {args.sets} study sets rendered "
-          f"at {args.sizes}; {os.cpu_count()} CPUs, {args.workers} workers; load average "
+          f"at {args.sizes}; {os.cpu_count()} CPUs, {args.workers} workers, batch {args.batch}; load average "
           f"{', '.join(f'{x:.1f}' for x in os.getloadavg())} at the start")  # fmt: skip
     best: dict[Path, tuple[dict[str, float], float]] = {}
     for r in range(args.rounds):

@@ -3,7 +3,7 @@
 ```toml
 [run]                      # name, folder (default runs/<name>), seed
 [data]                     # kind = "synthetic" | "jsonl" | "threedfront", room_type, split, ...
-[generate]                 # variations (20), workers, batch (conditions per work item)
+[generate]                 # variations (20), workers, batch (conditions per work item, 24)
 [sources.<name>]           # sampler = "<registered name>", and that sampler's options
 [filter]  [render]  [study]  ...  # sections of later stages, declared by those stages
 ```
@@ -310,7 +310,11 @@ DATA_KIND_KEYS: dict[str, tuple[str, ...]] = {
 }
 GENERATE_KEYS: dict[str, Key | None] = {
     "variations": Key(int, 20, minimum=1, maximum=MAX_VARIATIONS),
-    "batch": Key(int, 4, minimum=1, maximum=MAX_BATCH),
+    # floor plans per work item. Our generator decodes an item's layouts side by side, and a checked
+    # decode ends with a tail of steps for its hardest layouts that costs about the same for 240
+    # layouts as for 960: at 20 variations, 24 floor plans an item decode 1.3x faster than 12 and
+    # 48 another 1.1-1.2x (benchmarks on 96 floor plans), while a killed run loses one item per worker.
+    "batch": Key(int, 24, minimum=1, maximum=MAX_BATCH),
     "workers": Key(int, 1, minimum=1, maximum=MAX_WORKERS),
 }
 # [sources.<name>]: these keys are the run's; every other key is an option of the sampler
