@@ -54,15 +54,26 @@ ensure_venv() {
   [ -x .venv/bin/python ] || "$(find_python)" -m venv .venv
   echo "installing Python packages into .venv ($extras)"
   local spec="."; [ "$extras" = base ] || spec=".[$extras]"
-  # torch first, pinned, by pip: the CPU build; an unpinned resolve could pull a multi-GB CUDA build.
-  pip_quiet install -q --disable-pip-version-check --no-compile torch==2.13.0
+  # uv fetches and unpacks in parallel (a third of pip's time); pip where uv cannot be had.
+  local uv=""
+  if .venv/bin/pip install -q --disable-pip-version-check --no-compile uv >/dev/null 2>&1 && [ -x .venv/bin/uv ]; then
+    uv=.venv/bin/uv
+  fi
+  # torch first, pinned: the CPU build; an unpinned resolve could pull a multi-GB CUDA build. Where
+  # pip's wheel folder ($PIP_FIND_LINKS) holds that build, uv installs it from there by its exact
+  # name (6 s against pip's 15 s); otherwise pip resolves the pin as it always has.
+  local wheels="${PIP_FIND_LINKS:-}"
+  if [ -n "$uv" ] && [ -n "$wheels" ] && compgen -G "$wheels/torch-2.13.0+cpu-cp311-*.whl" >/dev/null; then
+    "$uv" pip install -q --python .venv/bin/python --find-links "$wheels" "torch==2.13.0+cpu"
+  else
+    pip_quiet install -q --disable-pip-version-check --no-compile torch==2.13.0
+  fi
   # torch's own modules compile to bytecode (see below) while the rest installs: 15 s of one core
   .venv/bin/python -c "import torch" >/dev/null 2>&1 &
   local warm=$!
-  # The rest through uv, which fetches and unpacks in parallel (a third of pip's time); pip where
-  # uv cannot be had. torch, installed and satisfying the pin, is left as it is.
-  if .venv/bin/pip install -q --disable-pip-version-check --no-compile uv >/dev/null 2>&1 && [ -x .venv/bin/uv ]; then
-    .venv/bin/uv pip install -q --python .venv/bin/python -e "$spec"
+  # The rest; torch, installed and satisfying the pin, is left as it is.
+  if [ -n "$uv" ]; then
+    "$uv" pip install -q --python .venv/bin/python -e "$spec"
   else
     echo "uv could not be installed: installing the rest with pip"
     pip_quiet install -q --disable-pip-version-check --no-compile -e "$spec"
