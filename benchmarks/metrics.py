@@ -4,9 +4,9 @@
   (evalkit.plot) for the same layouts: images per second and the ratio (target >= 2,000/s);
 - plausibility (navigability, clearance, out-of-bounds) in batches: layouts per second;
 - Inception features (the FID network, 299²) on this machine's CPU (or GPU): images per second,
-  measured on a sample and extrapolated to 5,000, as the ratio to the raster; the network as
-  evalkit runs it (frozen, optimised for inference) beside the network as loaded, with the ratio
-  and the largest difference of their features.
+  measured on a sample and extrapolated to 5,000, as the ratio to the raster; the images as
+  evalkit feeds them on a CPU (channels-last) beside the usual channels-first layout, with the
+  ratio and the largest difference of their features.
 
 Wall-clock and CPU-time rates are both printed: on a shared machine the wall clock mostly
 measures the other tenants.
@@ -88,7 +88,8 @@ def main() -> None:
     rate, rate_plain = len(imgs) / wi, len(imgs) / wp
     print(f"inception pool3 features on {net.device}: {rate:.2f} images/s wall, {len(imgs) / ci:.2f}/s CPU "
           f"({len(imgs)} images; 5,000 would take {5000 / rate / 60:.0f} min)")  # fmt: skip
-    print(f"  the network as loaded: {rate_plain:.2f} images/s wall; ratio optimised / plain {rate / rate_plain:.2f}x; "
+    print(f"  in the usual (channels-first) layout: {rate_plain:.2f} images/s wall; ratio channels-last / usual "
+          f"{rate / rate_plain:.2f}x; "
           f"largest feature difference {np.abs(fast - plain).max():.2e} (features up to {np.abs(plain).max():.2f})")
     print(f"ratio raster / inception: {len(layouts) / wall / rate:,.0f}x")
 

@@ -74,42 +74,31 @@ class Inception:
                 self.model = torch.jit.load(str(self.path), map_location=self.device).eval()
         except (RuntimeError, ValueError) as exc:
             raise EvalkitError(f"{self.path}: not a TorchScript network ({str(exc).splitlines()[0]})") from None
-        self.plain = self.model
-        self.model = optimized(self.model, self.device)
 
     @torch.no_grad()
     def features(self, images: np.ndarray, batch_size: int = 32, *, plain: bool = False) -> np.ndarray:
-        """``images : (B, H, W, 3) uint8`` -> ``(B, 2048) float32`` (``plain``: through the network
-        as loaded, without :func:`optimized`'s passes, to compare)."""
-        model = self.plain if plain else self.model
+        """``images : (B, H, W, 3) uint8`` -> ``(B, 2048) float32``.
+
+        On the CPU the images go in channels-last: oneDNN's convolutions and, above all, the pooling
+        layers run vectorised over channels (the pools took 30 % of a pass in the usual layout). The
+        features equal the usual layout's within float error (tests/metrics/test_inception.py);
+        ``plain`` takes the usual layout, to compare (benchmarks/metrics.py: 1.15-1.4x here)."""
         out = np.empty((len(images), DIMS), dtype=np.float32)
+        last = not plain and self.device.type == "cpu"
         threads = torch.get_num_threads()
         torch.set_num_threads(max(1, os.cpu_count() or 1))  # one big network: every core helps here
         try:
             for i in range(0, len(images), batch_size):
                 x = torch.from_numpy(np.ascontiguousarray(images[i : i + batch_size])).to(self.device)
                 x = x.permute(0, 3, 1, 2).float()
-                x = resize_tf_bilinear(x, SIZE)
-                f = model((x - 128.0) / 128.0)
+                x = (resize_tf_bilinear(x, SIZE) - 128.0) / 128.0
+                if last:
+                    x = x.contiguous(memory_format=torch.channels_last)
+                f = self.model(x)
                 out[i : i + len(x)] = f.reshape(len(x), -1).float().cpu().numpy()
         finally:
             torch.set_num_threads(threads)
         return out
-
-
-def optimized(model: torch.jit.ScriptModule, dev: torch.device) -> torch.jit.ScriptModule:
-    """The network frozen (weights inlined as constants) and, on the CPU, through TorchScript's
-    inference passes (``torch.jit.optimize_for_inference``), with features equal to the plain
-    network's within float error (tests/metrics/test_inception.py); benchmarks/metrics.py measures
-    the two side by side (1.3x once; about even with today's torch here, 0.90-1.02x, for 0.4 s at
-    load). The plain network where a pass does not apply."""
-    try:
-        with torch.no_grad(), warnings.catch_warnings():  # TorchScript's deprecation notices say nothing to a user
-            warnings.simplefilter("ignore", DeprecationWarning)
-            frozen = torch.jit.freeze(model)
-            return torch.jit.optimize_for_inference(frozen) if dev.type == "cpu" else frozen
-    except (RuntimeError, AttributeError, TypeError):
-        return model
 
 
 def resize_tf_bilinear(x: torch.Tensor, size: int) -> torch.Tensor:

@@ -50,11 +50,10 @@ class ConvNet(torch.nn.Module):
         return self.body(x).mean((2, 3)).repeat(1, 128)
 
 
-def test_the_optimised_network_gives_the_plain_networks_features(tmp_path):
+def test_channels_last_gives_the_usual_layouts_features(tmp_path):
     path = tmp_path / "conv.pt"
     torch.jit.script(ConvNet().eval()).save(str(path))
     net = inception.Inception(path, dev=torch.device("cpu"))
-    assert net.model is not net.plain  # the passes applied
     imgs = np.random.default_rng(3).integers(0, 256, (4, 64, 64, 3), dtype=np.uint8)
     fast, plain = net.features(imgs), net.features(imgs, plain=True)
     assert np.abs(plain).max() > 0.1 and np.allclose(fast, plain, rtol=1e-4, atol=1e-5)
@@ -94,4 +93,4 @@ def test_the_shipped_network_is_the_reference_one():
     imgs = np.random.default_rng(0).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
     f = net.features(imgs)
     assert f.shape == (2, 2048) and np.isfinite(f).all() and (f >= 0).all()  # pool3 follows a ReLU
-    assert np.allclose(f, net.features(imgs, plain=True), rtol=1e-4, atol=1e-5)  # the optimised network's are equal
+    assert np.allclose(f, net.features(imgs, plain=True), rtol=1e-4, atol=1e-5)  # channels-last gives the usual layout's
