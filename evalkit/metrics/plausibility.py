@@ -108,11 +108,13 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     oi, ov = ergonomics.members_first(obstacle_mask(batch))
     ob = _take(boxes, oi)  # (B, Ko, 5)
     lx, ly = _local(pts, ob)  # (B, P, Ko)
-    hw, hd = ob[:, None, :, 2] / 2, ob[:, None, :, 3] / 2
-    ex, ey = (lx.abs() - hw).clamp_min(0), (ly.abs() - hd).clamp_min(0)
+    # how far past each half-extent a cell lies (<= 0 inside: for floats, a - b <= 0 exactly when a <= b)
+    ex = lx.abs_().sub_(ob[:, None, :, 2] / 2)
+    ey = ly.abs_().sub_(ob[:, None, :, 3] / 2)
     obst = ov[:, None, :]
-    covered = ((lx.abs() <= hw) & (ly.abs() <= hd) & obst).any(-1) & floor  # (B, P) footprints
-    blocked = ((ex * ex + ey * ey <= cfg.person_radius**2) & obst).any(-1)
+    covered = ((ex <= 0) & (ey <= 0) & obst).any(-1) & floor  # (B, P) footprints
+    ex, ey = ex.clamp_min_(0), ey.clamp_min_(0)
+    blocked = ((ex.mul_(ex).add_(ey.mul_(ey)) <= cfg.person_radius**2) & obst).any(-1)
     free = floor & ~blocked
     del lx, ly, ex, ey
 
@@ -168,10 +170,17 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     regions, rmask, kind = _take(regions, oi), _take(rmask, oi), _take(kind, oi)  # (B, Ko, 2, 5), (B, Ko, 2), (B, Ko)
     Ko = oi.shape[1]
     needs = rmask & (kind != ergonomics.REGION_OPENING)[..., None] & ov[..., None]  # (B, Ko, 2)
-    flat = regions.reshape(B, Ko * 2, 5)
+    # only the regions some object needs are tested against the grid (most objects have one side
+    # or none): gathered to the front, as the objects were
+    ri, rv = ergonomics.members_first(needs.reshape(B, Ko * 2))
+    flat = _take(regions.reshape(B, Ko * 2, 5), ri)  # (B, Kr, 5)
     rx, ry = _local(pts, flat)
-    in_region = (rx.abs() <= flat[:, None, :, 2] / 2) & (ry.abs() <= flat[:, None, :, 3] / 2)  # (B, P, 2Ko)
-    hit = (in_region & reachable[..., None]).any(1).reshape(B, Ko, 2)
+    in_region = (rx.abs() <= flat[:, None, :, 2] / 2) & (ry.abs() <= flat[:, None, :, 3] / 2)  # (B, P, Kr)
+    del rx, ry
+    hit_r = (in_region & reachable[..., None]).any(1) & rv  # (B, Kr)
+    hit = torch.zeros(B, Ko * 2 + 1, dtype=torch.bool, device=hit_r.device)  # a spare slot for the padding
+    hit.scatter_(1, torch.where(rv, ri, Ko * 2), hit_r)
+    hit = hit[:, : Ko * 2].reshape(B, Ko, 2)
     ok = (hit & needs).any(-1) | ~needs.any(-1)
     access = torch.where(has_door, ok.all(-1).to(dt), torch.full((B,), float("nan"), dtype=dt, device=ok.device))
 
