@@ -8,7 +8,11 @@ category distribution at the start of each object is kept and the new category i
 Slots advance in phase: at global step s a slot feeds position p only when ``p % 6 == s % 6``; a
 slot that rolled back waits a step. So every slot finishes its objects at the same steps, and the
 intersection check runs as one batched call every sixth step instead of at every step.
-A finished slot takes the next layout from the queue (continuous batching).
+A finished slot takes the next layout from the queue (continuous batching). The queue deals the
+floor plans round-robin (the first variation of each, then the second...), and once a layout
+restarts, the waiting variations of its floor plan move to the front: restarts run one after
+another, so a floor plan that needs them is better started early than last, and variations of one
+floor plan running side by side share their prefix (below). The order changes no layout.
 
 Two things make re-sampling cheap without changing what it gives. With arg-max attributes an
 object is a function of its category and the tokens before it, so a category that already failed
@@ -323,11 +327,15 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
     slots = _Slots(S, model, v_max)
     cache = KVCache(model.cfg, S, device=None)
     lo, span = bounds.ranges()
-    queue = 0  # next job to assign
+    groups = _groups(jobs)
+    queue = 0  # jobs assigned so far: pending[queue:] wait, front first
+    # one variation of every floor plan first, then the second of each...: restarts run one after
+    # another, and the first variations tell which floor plans restart, whose others then go first
+    pending = _round_robin(groups)
+    hot_seen: set[int] = set()  # groups whose waiting jobs were moved to the front
     step = 0
     furniture_argmax = options.attributes == "argmax"
     book = _Book(results, len(jobs), stats, furniture_argmax and options.intersection_check)
-    groups = _groups(jobs)
     shared = _Shared(groups, furniture_argmax) if options.share_prefixes else None
     rooms: dict[int, torch.Tensor] = {}  # group -> its floor plan's encoding
     while True:
@@ -335,9 +343,16 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
         # --- assign waiting jobs to free slots
         free = (slots.job == FREE).nonzero().squeeze(-1)
         injected = _NONE
+        if book.hot - hot_seen and queue < len(jobs):
+            # a layout of these floor plans restarted: their other variations are likely to restart
+            # too, and restarts run one after another, so they start next rather than last
+            hot = book.hot - hot_seen
+            hot_seen |= hot
+            rest = pending[queue:]
+            pending[queue:] = [j for j in rest if groups[j] in hot] + [j for j in rest if groups[j] not in hot]
         if len(free) and queue < len(jobs):
             take = free[: len(jobs) - queue]
-            new_jobs = list(range(queue, queue + len(take)))
+            new_jobs = pending[queue : queue + len(take)]
             queue += len(take)
             _assign(slots, take, [jobs[i] for i in new_jobs], new_jobs, [groups[i] for i in new_jobs], model, rooms)
             if shared is not None:  # a floor plan's prefix decoded already: its cache is copied, not computed
@@ -648,6 +663,15 @@ def _groups(jobs: list[Job]) -> list[int]:
     return out
 
 
+def _round_robin(groups: list[int]) -> list[int]:
+    """Job indices: the first job of each group (in order of first appearance), then the second..."""
+    members: dict[int, list[int]] = {}
+    for j, g in enumerate(groups):
+        members.setdefault(g, []).append(j)
+    lists = list(members.values())
+    return [m[k] for k in range(max(map(len, lists), default=0)) for m in lists if k < len(m)]
+
+
 def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int], groups: list[int],
             model: LayoutTransformer, rooms: dict[int, torch.Tensor]) -> None:  # fmt: skip
     now = time.perf_counter()
@@ -735,6 +759,7 @@ class _Book:
         # (group, layout key) -> {tokens before a place: categories a restarted attempt found a dead end at}
         self.dead: dict[tuple[int, int], dict[bytes, torch.Tensor]] = {}
         self.draw_first: set[tuple[int, int]] = set()  # (group, layout key): attempts draw the first object
+        self.hot: set[int] = set()  # groups a layout of which restarted
 
     def restarted(self, slots: _Slots, job: int, attempt: int, rejected: int) -> None:
         self.restarts.setdefault(job, {})[attempt] = rejected
@@ -1094,6 +1119,7 @@ def _end_attempts(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, options
             else:
                 book.dead_end(slots, s_, p)
         book.restarted(slots, j, a, int(slots.rejected[s_]))
+        book.hot.add(int(slots.group[s_]))
         if int(slots.job[s_]) == FREE:  # the layout was made by a later attempt that had finished
             continue
         if book.highest[j] > a:  # the next attempt is under way in another slot
