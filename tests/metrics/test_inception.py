@@ -93,4 +93,4 @@ def test_the_shipped_network_is_the_reference_one():
     imgs = np.random.default_rng(0).integers(0, 255, (2, 64, 64, 3), dtype=np.uint8)
     f = net.features(imgs)
     assert f.shape == (2, 2048) and np.isfinite(f).all() and (f >= 0).all()  # pool3 follows a ReLU
-    assert np.allclose(f, net.features(imgs, plain=True), rtol=1e-4, atol=1e-5)  # channels-last gives the usual layout's
+    assert np.allclose(f, net.features(imgs, plain=True), rtol=1e-4, atol=1e-5)  # as in the usual layout
