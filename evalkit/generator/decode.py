@@ -146,6 +146,7 @@ class DecodeStats:
     shared_rows: int = 0  # objects copied from another variation or attempt instead of decoded
     dead_ends: int = 0  # objects a restarted attempt left as dead ends for the attempts after it
     first_drawn: int = 0  # attempts that drew their first object's attributes (one before backed up to it)
+    promoted: int = 0  # waiting layouts moved to the front of the queue (a variation of theirs restarted)
     compactions: list[int] = field(default_factory=list)
     busy: list[int] = field(default_factory=list)  # slots in use at each step
 
@@ -349,7 +350,9 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
             hot = book.hot - hot_seen
             hot_seen |= hot
             rest = pending[queue:]
-            pending[queue:] = [j for j in rest if groups[j] in hot] + [j for j in rest if groups[j] not in hot]
+            first = [j for j in rest if groups[j] in hot]
+            pending[queue:] = first + [j for j in rest if groups[j] not in hot]
+            stats.promoted += len(first)
         if len(free) and queue < len(jobs):
             take = free[: len(jobs) - queue]
             new_jobs = pending[queue : queue + len(take)]

@@ -291,6 +291,8 @@ def test_restarts_that_avoid_their_dead_ends_decode_what_the_naive_rules_give(sl
     stats = dc.DecodeStats()
     results = dc.decode(s.ckpt.model, s.ckpt.bounds, jobs, opt, stats)
     assert stats.dead_ends > 0
+    if slots < len(jobs):  # the queue dealt the floor plans round-robin and moved restarting ones forward
+        assert dc._round_robin(dc._groups(jobs)) == [0, 3, 6, 1, 4, 7, 2, 5, 8] and stats.promoted > 0
     for job, res in zip(jobs, results, strict=True):
         seq, rejected, restarts = naive(s.ckpt.model, s.ckpt.bounds, job, opt)
         assert res.tokens.tolist() == seq
