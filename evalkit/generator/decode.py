@@ -333,7 +333,6 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
     # one variation of every floor plan first, then the second of each...: restarts run one after
     # another, and the first variations tell which floor plans restart, whose others then go first
     pending = _round_robin(groups)
-    hot_seen: set[int] = set()  # groups whose waiting jobs were moved to the front
     step = 0
     furniture_argmax = options.attributes == "argmax"
     book = _Book(results, len(jobs), stats, furniture_argmax and options.intersection_check)
@@ -344,11 +343,11 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
         # --- assign waiting jobs to free slots
         free = (slots.job == FREE).nonzero().squeeze(-1)
         injected = _NONE
-        if book.hot - hot_seen and queue < len(jobs):
+        if book.newly_hot and queue < len(jobs):
             # a layout of these floor plans restarted: their other variations are likely to restart
             # too, and restarts run one after another, so they start next rather than last
-            hot = book.hot - hot_seen
-            hot_seen |= hot
+            hot = set(book.newly_hot)
+            book.newly_hot.clear()
             rest = pending[queue:]
             first = [j for j in rest if groups[j] in hot]
             pending[queue:] = first + [j for j in rest if groups[j] not in hot]
@@ -763,6 +762,7 @@ class _Book:
         self.dead: dict[tuple[int, int], dict[bytes, torch.Tensor]] = {}
         self.draw_first: set[tuple[int, int]] = set()  # (group, layout key): attempts draw the first object
         self.hot: set[int] = set()  # groups a layout of which restarted
+        self.newly_hot: list[int] = []  # ... since the queue last moved their waiting jobs forward
 
     def restarted(self, slots: _Slots, job: int, attempt: int, rejected: int) -> None:
         self.restarts.setdefault(job, {})[attempt] = rejected
@@ -1122,7 +1122,9 @@ def _end_attempts(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, options
             else:
                 book.dead_end(slots, s_, p)
         book.restarted(slots, j, a, int(slots.rejected[s_]))
-        book.hot.add(int(slots.group[s_]))
+        if int(slots.group[s_]) not in book.hot:
+            book.hot.add(int(slots.group[s_]))
+            book.newly_hot.append(int(slots.group[s_]))
         if int(slots.job[s_]) == FREE:  # the layout was made by a later attempt that had finished
             continue
         if book.highest[j] > a:  # the next attempt is under way in another slot
