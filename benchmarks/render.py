@@ -5,6 +5,10 @@ public ``OffscreenRenderer.render``, measured side by side (interleaved) in one 
 
     .venv/bin/python benchmarks/render.py [--frames 36] [--size 256] [--repeats 7]
 
+Then the two sizes of the paper's study (``--pair 256 512``, as the pipeline renders them: the
+smaller made from the larger's frames) against drawing each size (the way it was before), both
+layout -> two MP4s, interleaved.
+
 Targets (2 CPU cores): at most 2 s per orbit; at most 1.3 times the bare loop.
 """
 
@@ -48,6 +52,8 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--no-lit", action="store_true", help="skip the lit-shader reference")
+    ap.add_argument("--pair", type=int, nargs=2, default=(256, 512), metavar="PX",
+                    help="two sizes rendered together (default 256 512); 0 0 skips that part")
     args = ap.parse_args()
 
     from evalkit.render import batch, encode, offscreen
@@ -144,7 +150,43 @@ def main() -> None:
     verdict = {True: "met", False: "MISSED"}
     print(f"targets: <= 2 s per orbit: {verdict[ok_time]}; ratio <= 1.3: {verdict[ok_ratio]}")
     video.unlink()
+    if all(args.pair):
+        pair(layout, args, tmp)
     tmp.rmdir()
+
+
+def pair(layout: Layout, args, tmp: Path) -> None:
+    """Two sizes from one drawing (the pipeline's way) against drawing each, interleaved."""
+    import shutil
+
+    from evalkit.render import batch
+
+    options = batch.RenderOptions(frames=args.frames, sizes=tuple(args.pair), formats=("mp4",), top=False,
+                                  poster=False)  # fmt: skip
+    derive = batch.drawn_from
+
+    def run(mode: str) -> float:
+        batch.drawn_from = derive if mode == "derived" else (lambda sizes: {s: s for s in sizes})
+        try:
+            t0 = time.perf_counter()
+            batch.render_layout(layout, tmp / mode, options)
+            return time.perf_counter() - t0
+        finally:
+            batch.drawn_from = derive
+            for p in tmp.glob(f"{mode}*"):
+                p.unlink() if p.is_file() else shutil.rmtree(p)
+
+    run("derived"), run("drawn")
+    t = {"derived": [], "drawn": []}
+    for _ in range(args.repeats):
+        for mode in t:
+            t[mode].append(run(mode))
+    d, e = statistics.median(t["derived"]), statistics.median(t["drawn"])
+    print(f"\nsizes {args.pair[0]} and {args.pair[1]}, layout -> two MP4s, median of {args.repeats} interleaved runs:")
+    made = batch.drawn_from(args.pair)
+    print(f"  smaller made from the larger's frames {d:6.3f} s  ({min(t['derived']):.3f})  [size: drawn at {made}]")
+    print(f"  each size drawn                       {e:6.3f} s  ({min(t['drawn']):.3f})")
+    print(f"  ratio drawn / made: {e / d:.2f}x")
 
 
 if __name__ == "__main__":

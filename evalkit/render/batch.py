@@ -36,7 +36,8 @@ MAX_TOP_EXTENT = 1000.0  # metres; the layout format's coordinate bound
 @dataclass(frozen=True)
 class RenderOptions:
     """What to render and how. ``sizes``: square frame sizes in pixels, the first one the primary
-    (``<stem>.mp4``, ``<stem>.png``), the others ``<stem>_<size>.mp4`` ...; ``formats``: videos
+    (``<stem>.mp4``, ``<stem>.png``), the others ``<stem>_<size>.mp4`` ... (a size that divides a
+    larger one is that one's frames averaged, see :func:`drawn_from`); ``formats``: videos
     (``mp4``, ``gif``, ``webp``) and ``glb`` (the 3D scene, y up); a poster PNG (the first frame) per
     size unless ``poster`` is false, a top-down PNG (``<stem>_top.png``) unless ``top`` is false.
     ``style``/``top_style``: ``shaded`` or ``semantic`` (unlit category colours). ``future_dir``: a
@@ -264,6 +265,28 @@ def render_item(item: RenderItem) -> ItemResult:
     return ItemResult(lid, [str(p) for p in written], seconds=time.perf_counter() - t0)
 
 
+def drawn_from(sizes: Sequence[int]) -> dict[int, int]:
+    """For each frame size, the size whose drawing gives its frames: itself, or the smallest larger
+    size drawn that is a whole multiple of it. A 256 px orbit beside a 512 px one is the 512 px
+    frames averaged over 2 x 2 pixels (the same picture, anti-aliased further), not drawn again:
+    drawing is nearly all of rendering's time, averaging a frame takes a millisecond."""
+    drawn: list[int] = []
+    out: dict[int, int] = {}
+    for s in sorted(sizes, reverse=True):
+        multiples = [d for d in drawn if d % s == 0]
+        out[s] = min(multiples) if multiples else s
+        if not multiples:
+            drawn.append(s)
+    return out
+
+
+def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
+    """``frame`` (H, W, 3) uint8 averaged over ``factor`` x ``factor`` pixel blocks (rounded)."""
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(np.ascontiguousarray(frame)).reduce(factor))
+
+
 def render_layout(layout: Layout, stem: str | os.PathLike, options: RenderOptions = RenderOptions(),
                   only: set[str] | None = None, threads: int | None = None) -> list[Path]:  # fmt: skip
     """Render ``layout`` to the files of :func:`output_paths` (those named in ``only``, if given)."""
@@ -280,33 +303,41 @@ def render_layout(layout: Layout, stem: str | os.PathLike, options: RenderOption
         scene = scene3d.build_scene(layout, _library(options))
         if "glb" in want:
             written.append(scene3d.export_glb(scene, want["glb"]))
-        for size, tail in tails.items():
-            keep = [f for f in ("gif", "webp") if f"{f}{tail}" in want]
-            mp4 = writers.get(size)
-            poster = f"poster{tail}" in want
-            if mp4 is None and not keep and not poster:
+        source = drawn_from(options.sizes)
+        for drawn in (s for s in options.sizes if source[s] == s):
+            # this size's frames, and those of the sizes made from them
+            wanted = {}
+            for size in (s for s in options.sizes if source[s] == drawn):
+                tail = tails[size]
+                keep = [f for f in ("gif", "webp") if f"{f}{tail}" in want]
+                if writers.get(size) is not None or keep or f"poster{tail}" in want:
+                    wanted[size] = (writers.get(size), keep, f"poster{tail}" in want, [], [])
+            if not wanted:
                 continue
-            r = renderer(size, threads)
-            frames: list[np.ndarray] = []
-            first = None
+            all_frames = any(mp4 is not None or keep for mp4, keep, *_ in wanted.values())
+            r = renderer(drawn, threads)
             for frame in r.orbit(scene, options.orbit, options.style):
-                if first is None:
-                    first = frame
-                if mp4 is None and not keep:
-                    break  # a poster alone needs only the first view
+                for size, (mp4, keep, _, firsts, frames) in wanted.items():
+                    f = frame if size == drawn else shrink(frame, drawn // size)
+                    if not firsts:
+                        firsts.append(f)
+                    if mp4 is not None:
+                        mp4.write(f)
+                    if keep:
+                        frames.append(f)
+                if not all_frames:
+                    break  # posters alone need only the first view
+            for size, (mp4, keep, poster, firsts, frames) in wanted.items():
+                tail = tails[size]
                 if mp4 is not None:
-                    mp4.write(frame)
-                if keep:
-                    frames.append(frame)
-            if mp4 is not None:
-                written.append(mp4.close())
-                del writers[size]
-            if "gif" in keep:
-                written.append(encode.write_gif(want[f"gif{tail}"], frames, options.fps))
-            if "webp" in keep:
-                written.append(encode.write_webp(want[f"webp{tail}"], frames, options.fps))
-            if poster and first is not None:
-                written.append(encode.write_png(want[f"poster{tail}"], first))
+                    written.append(mp4.close())
+                    del writers[size]
+                if "gif" in keep:
+                    written.append(encode.write_gif(want[f"gif{tail}"], frames, options.fps))
+                if "webp" in keep:
+                    written.append(encode.write_webp(want[f"webp{tail}"], frames, options.fps))
+                if poster and firsts:
+                    written.append(encode.write_png(want[f"poster{tail}"], firsts[0]))
     finally:
         for w in writers.values():
             w.abort()

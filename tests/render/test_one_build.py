@@ -63,3 +63,45 @@ def test_a_top_view_after_an_orbit_is_the_top_view_alone(style):
     after = r.top_down(scene, style)
     alone = r.top_down(scene3d.build_scene(spread_room()), style)  # a scene this renderer has not drawn
     assert (after == alone).all()
+
+
+def test_a_size_that_divides_a_larger_one_is_its_frames_averaged(tmp_path):
+    import numpy as np
+
+    from evalkit.render import encode
+
+    assert batch.drawn_from((256, 512)) == {512: 512, 256: 512}
+    assert batch.drawn_from((96, 320)) == {320: 320, 96: 96}
+    assert batch.drawn_from((128, 256, 512, 384)) == {512: 512, 384: 384, 256: 512, 128: 384}
+    options = RenderOptions(frames=4, sizes=(96, 192), formats=("mp4", "gif"))
+    layout = spread_room()
+    render_layout(layout, tmp_path / "both", options)
+    both = output_paths(tmp_path / "both", options)
+    assert all(p.exists() for p in both.values())
+    from PIL import Image
+
+    def png(key):
+        return np.asarray(Image.open(both[key]).convert("RGB"))
+
+    assert (png("poster") == batch.shrink(png("poster_192"), 2)).all()  # PNG: exact
+    large, small = encode.read_video(both["mp4_192"])[0], encode.read_video(both["mp4"])[0]
+    assert len(small) == len(large) == 4 and small[0].shape == (96, 96, 3)
+    # the 96 px pictures drawn on their own differ at edges only (anti-aliasing)
+    alone = RenderOptions(frames=4, sizes=(96,), formats=("mp4",))
+    render_layout(layout, tmp_path / "alone", alone)
+    a = encode.read_video(output_paths(tmp_path / "alone", alone)["mp4"])[0]
+    b = encode.read_video(both["mp4"])[0]
+    assert np.abs(np.stack(a).astype(int) - np.stack(b).astype(int)).mean() < 3.0
+
+
+def test_the_drawn_size_is_drawn_once_for_the_sizes_it_gives(monkeypatch, tmp_path):
+    sizes = []
+    inner = offscreen.Renderer.orbit
+
+    def counted(self, *a, **k):
+        sizes.append(self.width)
+        return inner(self, *a, **k)
+
+    monkeypatch.setattr(offscreen.Renderer, "orbit", counted)
+    render_layout(spread_room(), tmp_path / "a", RenderOptions(frames=3, sizes=(96, 192)))
+    assert sizes == [192]
