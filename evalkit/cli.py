@@ -89,7 +89,7 @@ COMMAND_MODULES = (
     "evalkit.samplercheck",  # sampler check
     "evalkit.generator.cli",  # train, sample
     "evalkit.render.cli",  # render
-    "evalkit.metrics.stage",  # metrics
+    "evalkit.metrics.cli",  # metrics
     "study.cli",  # study build/publish/collect/serve/simulate/analyze
     "reports.cli",  # report
     "evalkit.pipeline",  # pipeline

@@ -106,3 +106,12 @@ def test_usage_errors_are_exit_2(capsys):
     with pytest.raises(SystemExit) as info:
         main(["score"])
     assert info.value.code == 2
+
+
+def test_the_parser_of_every_command_imports_none_of_the_heavy_libraries():
+    # `evalkit --help` and every command's start-up build the whole parser: the command modules keep
+    # torch, pandas, scipy and matplotlib inside their command functions
+    code = ("import sys; from evalkit.cli import build_parser; build_parser(); "
+            "print(' '.join(m for m in ('torch', 'pandas', 'scipy', 'matplotlib') if m in sys.modules))")  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""

@@ -34,7 +34,6 @@ The ground truth repeats its one layout per variation; it counts once per floor 
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
@@ -581,27 +580,3 @@ def format_table(table: pd.DataFrame) -> str:
         ci = "" if math.isnan(r.ci_low) else f"[{r.ci_low:.4g}, {r.ci_high:.4g}]"
         lines.append(f"{r.source:<30}{r.metric:<19}{r.value:>10.4g}{ci:>24}{r.n:>6}")
     return "\n".join(lines)
-
-
-# ---------------------------------------------------------------------------------------------- CLI
-
-
-def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("metrics", help="FID, KID, SCA, category KL and plausibility per source",
-                       description="The field's standard metrics for every source of a run folder, with "
-                       "intervals: writes RUN/metrics.csv and RUN/metrics/. Options come from the run's "
-                       "[metrics] config section.")  # fmt: skip
-    p.add_argument("run", type=Path)
-    p.add_argument("--inception", type=Path, help="the TorchScript Inception network (default: evalkit[metrics]'s)")
-    p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=_cmd_metrics)
-
-
-def _cmd_metrics(args: argparse.Namespace) -> int:
-    if not args.run.is_dir():
-        raise EvalkitError(f"{args.run}: no such run folder")
-    if args.inception is not None and not args.inception.is_file():
-        raise EvalkitError(f"--inception {args.inception}: no such file")
-    metrics_run(args.run, inception=args.inception, progress=not args.quiet)
-    sys.stdout.flush()
-    return 0

@@ -1,0 +1,33 @@
+"""``evalkit metrics RUN``: the command line of :mod:`evalkit.metrics.stage`. Only argparse here, so
+that every ``evalkit`` command starts without the metrics' imports (pandas, scipy, matplotlib)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from evalkit.errors import EvalkitError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("metrics", help="FID, KID, SCA, category KL and plausibility per source",
+                       description="The field's standard metrics for every source of a run folder, with "
+                       "intervals: writes RUN/metrics.csv and RUN/metrics/. Options come from the run's "
+                       "[metrics] config section.")  # fmt: skip
+    p.add_argument("run", type=Path)
+    p.add_argument("--inception", type=Path, help="the TorchScript Inception network (default: evalkit[metrics]'s)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_cmd_metrics)
+
+
+def _cmd_metrics(args: argparse.Namespace) -> int:
+    if not args.run.is_dir():
+        raise EvalkitError(f"{args.run}: no such run folder")
+    if args.inception is not None and not args.inception.is_file():
+        raise EvalkitError(f"--inception {args.inception}: no such file")
+    from evalkit.metrics.stage import metrics_run
+
+    metrics_run(args.run, inception=args.inception, progress=not args.quiet)
+    sys.stdout.flush()
+    return 0
