@@ -112,13 +112,34 @@ def soft_aggregate(e: torch.Tensor, mask: torch.Tensor, beta: float, largest: bo
     return (w * torch.where(mask, e, torch.zeros_like(e))).sum(-1)
 
 
+def _dot_to(v: torch.Tensor, q: torch.Tensor, points: torch.Tensor, cfg: ErgoConfig = DEFAULT,
+            outward: bool = False) -> torch.Tensor:  # fmt: skip
+    """``<v, norm(q - b)>`` for every point b of ``points`` (``<v, norm(b - q)>`` if ``outward``):
+    v, q (..., 2), points (..., K, 2) -> (..., K).
+
+    The arithmetic of ``_dot(v.unsqueeze(-2), norm(q.unsqueeze(-2) - points))``, value for value,
+    on x and y apart: tensors whose last dimension is a pair run 4x slower here (their inner loops
+    are two elements long), and these (viewers x targets x lights) are the largest of the activities.
+    """
+    vx, vy = (c.unsqueeze(-1) for c in _xy(v))
+    qx, qy = (c.unsqueeze(-1) for c in _xy(q))
+    bx, by = _xy(points)
+    dx, dy = (bx - qx, by - qy) if outward else (qx - bx, qy - by)
+    n = torch.sqrt((dx * dx + dy * dy) + cfg.norm_eps)
+    return vx * (dx / n) + vy * (dy / n)
+
+
+def _xy(v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    return v[..., 0].contiguous(), v[..., 1].contiguous()
+
+
 def lighting(v: torch.Tensor, q: torch.Tensor, lights: torch.Tensor, light_mask: torch.Tensor,
              cfg: ErgoConfig = DEFAULT) -> torch.Tensor:  # fmt: skip
     """``E_L``: light should come from behind the viewer onto the target; 1 without lights.
 
     v, q : (..., 2) view direction and target — lights : (..., L, 2), light_mask : (..., L)
     """
-    e = (1 - _dot(v.unsqueeze(-2), norm(q.unsqueeze(-2) - lights, cfg))) / 2
+    e = (1 - _dot_to(v, q, lights, cfg)) / 2
     out = soft_aggregate(e, light_mask, cfg.beta, largest=False)
     return torch.where(light_mask.any(-1), out, torch.ones_like(out))
 
@@ -129,7 +150,7 @@ def glare(v: torch.Tensor, p: torch.Tensor, sources: torch.Tensor, source_mask: 
 
     v, p : (..., 2) view direction and viewer — sources : (..., G, 2), source_mask : (..., G)
     """
-    e = (1 + _dot(v.unsqueeze(-2), norm(sources - p.unsqueeze(-2), cfg))) / 2
+    e = (1 + _dot_to(v, p, sources, cfg, outward=True)) / 2
     out = soft_aggregate(e, source_mask, cfg.beta, largest=True)
     return torch.where(source_mask.any(-1), out, torch.zeros_like(out))
 
