@@ -120,6 +120,24 @@ class LayoutColumns:
                    _starts([len(lay.objects) for lay in layouts]), _categories(objs), _fields(objs, OBJECT_FIELDS),
                    heights, _starts(list(map(len, plans))), verts, verts)  # fmt: skip
 
+    @classmethod
+    def concat(cls, parts: Sequence[LayoutColumns]) -> LayoutColumns:
+        """The layouts of ``parts`` one after another (their ids need not differ)."""
+        if len(parts) == 1:
+            return parts[0]
+
+        def starts(name: str) -> np.ndarray:
+            return _starts(np.concatenate([np.diff(getattr(p, name)) for p in parts]) if parts else [])
+
+        def cat(name: str, width: tuple[int, ...] = ()) -> np.ndarray:
+            arrays = [getattr(p, name) for p in parts]
+            return np.concatenate(arrays) if arrays else np.zeros((0, *width))
+
+        return cls([i for p in parts for i in p.ids], [r for p in parts for r in p.room_types],
+                   [m for p in parts for m in p.metas], starts("obj_start"), cat("category").astype(np.int64),
+                   cat("boxes", (len(OBJECT_FIELDS),)), cat("height"), starts("vert_start"), cat("vertices", (2,)),
+                   cat("raw_vertices", (2,)))  # fmt: skip
+
     def batch(self, start: int = 0, stop: int | None = None, *, dtype: torch.dtype = torch.float32,
               device: torch.device | str | None = None, max_objects: int | None = None) -> LayoutBatch:  # fmt: skip
         """Layouts ``start:stop`` padded, equal to :func:`~evalkit.layout.to_batch` of them."""
@@ -328,10 +346,38 @@ _BULK_VERTICES = 32  # larger plans (rare) go one by one through the per-record 
 _EPS = np.finfo(np.float64).eps
 
 
+_PLANS: dict[bytes, np.ndarray] = {}  # a floor plan's vertices as read (bytes) -> checked, counter-clockwise
+_PLANS_KEPT = 1 << 16
+
+
 def _checked_plans(raw: np.ndarray, start: np.ndarray, n_vert: np.ndarray) -> np.ndarray:
     """The floor plans made counter-clockwise, as :class:`~evalkit.layout.FloorPlan` makes them,
     each checked as :meth:`~evalkit.layout.FloorPlan.problem` checks it; raises :class:`_Doubt`
-    where a plan fails or where rounding could make the two computations disagree."""
+    where a plan fails or where rounding could make the two computations disagree.
+
+    Each distinct plan is checked once per process: the 20 variations of a floor plan share it in
+    each of a run's source files, and small files pay numpy's fixed costs (a run's 2,000 files:
+    most of a report's reading)."""
+    bounds = start.tolist()
+    keys = [raw[a:b].tobytes() for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+    found: dict[bytes, np.ndarray | None] = {}
+    first: dict[bytes, int] = {}
+    for i, k in enumerate(keys):
+        if k not in found:
+            found[k], first[k] = _PLANS.get(k), i
+    new = [k for k, v in found.items() if v is None]
+    if new:
+        counts = n_vert[[first[k] for k in new]]
+        rows = np.concatenate([np.arange(bounds[first[k]], bounds[first[k] + 1]) for k in new])
+        checked, at = _check_plans(raw[rows], _starts(counts), counts), _starts(counts).tolist()
+        found.update((k, checked[at[j] : at[j + 1]]) for j, k in enumerate(new))
+        if len(_PLANS) + len(new) > _PLANS_KEPT:
+            _PLANS.clear()
+        _PLANS.update((k, found[k]) for k in new)
+    return np.concatenate([found[k] for k in keys]) if keys else raw.copy()
+
+
+def _check_plans(raw: np.ndarray, start: np.ndarray, n_vert: np.ndarray) -> np.ndarray:
     out = raw.copy()
     for n in np.unique(n_vert).tolist():
         plans = np.flatnonzero(n_vert == n)

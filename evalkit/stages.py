@@ -282,27 +282,44 @@ def read_source_file(path: str | Path, source: str) -> list:
     """The layouts of one ``layouts/<source>/<floor plan>.jsonl``, with the identity generate gives
     them checked (``meta.source`` is the folder's source, one ``meta.floor_plan_id`` per file,
     ``meta.variation`` counting from 0); a file that breaks it is one line naming file, line and field."""
-    from evalkit.errors import InputError
     from evalkit.layout import read_layouts
 
-    path = Path(path)
     layouts = read_layouts(path)
-    lines = [i for i, text in enumerate(path.read_text(encoding="utf-8").splitlines(), 1) if text.strip()]
-    hint = "; generate writes it: remove the file and rerun `evalkit generate`"
-    for k, (lay, line) in enumerate(zip(layouts, lines, strict=True)):
-        meta = lay.meta
-        if meta.get("source") != source:
-            raise InputError(path, line, "meta.source", f"expected {source!r} (the file's folder), "
-                                                        f"got {meta.get('source')!r}{hint}")  # fmt: skip
-        fp = meta.get("floor_plan_id")
-        if not isinstance(fp, str) or not fp:
-            raise InputError(path, line, "meta.floor_plan_id", f"must be a non-empty string, got {fp!r}{hint}")
-        first = layouts[0].meta["floor_plan_id"]
-        if fp != first:
-            raise InputError(path, line, "meta.floor_plan_id", f"{fp!r}, the first layout's is {first!r}{hint}")
-        if meta.get("variation") != k or isinstance(meta.get("variation"), bool):
-            raise InputError(path, line, "meta.variation", f"expected {k}, got {meta.get('variation')!r}{hint}")
+    check_source_metas(path, [lay.meta for lay in layouts], source)
     return layouts
+
+
+def read_source_columns(path: str | Path, source: str):
+    """:func:`read_source_file` as columns (:class:`evalkit.layout_bulk.LayoutColumns`), for the
+    stages that need the numbers only."""
+    from evalkit.layout_bulk import read_columns
+
+    columns = read_columns(path)
+    check_source_metas(path, columns.metas, source)
+    return columns
+
+
+def check_source_metas(path: str | Path, metas: Sequence[dict], source: str) -> None:
+    """The identity generate gives the layouts of one source file (see :func:`read_source_file`)."""
+    from evalkit.errors import InputError
+
+    hint = "; generate writes it: remove the file and rerun `evalkit generate`"
+    first = metas[0].get("floor_plan_id") if metas else None
+    for k, meta in enumerate(metas):
+        problem = None
+        fp = meta.get("floor_plan_id")
+        if meta.get("source") != source:
+            problem = "meta.source", f"expected {source!r} (the file's folder), got {meta.get('source')!r}{hint}"
+        elif not isinstance(fp, str) or not fp:
+            problem = "meta.floor_plan_id", f"must be a non-empty string, got {fp!r}{hint}"
+        elif fp != first:
+            problem = "meta.floor_plan_id", f"{fp!r}, the first layout's is {first!r}{hint}"
+        elif meta.get("variation") != k or isinstance(meta.get("variation"), bool):
+            problem = "meta.variation", f"expected {k}, got {meta.get('variation')!r}{hint}"
+        if problem is not None:  # the line of the k-th record: only now is the file read again
+            text = Path(path).read_text(encoding="utf-8").splitlines()
+            line = [i for i, t in enumerate(text, 1) if t.strip()][k]
+            raise InputError(path, line, *problem)
 
 
 def _read_run_layouts(run: RunFolder) -> dict[str, dict[str, list]]:
@@ -407,16 +424,19 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
 # ---------------------------------------------------------------------------------------------- score
 
 
-def _score_files(paths: Sequence[str]) -> list[dict]:
+def _score_files(paths: Sequence[str]):
+    """The score rows of some source files, read in bulk (no Layout object in between)."""
     from evalkit import scoring
+    from evalkit.layout_bulk import LayoutColumns
 
-    layouts = [lay for p in paths for lay in read_source_file(p, Path(p).parent.name)]
-    df = scoring.score_table(layouts)
-    df.insert(1, "source", [lay.meta["source"] for lay in layouts])
-    df.insert(2, "floor_plan_id", [lay.meta["floor_plan_id"] for lay in layouts])
-    df.insert(3, "variation", [lay.meta["variation"] for lay in layouts])
-    df["gave_up"] = [int(bool(lay.meta.get("gave_up", False))) for lay in layouts]  # never in an ergonomic mean
-    return df.to_dict("records")
+    columns = LayoutColumns.concat([read_source_columns(p, Path(p).parent.name) for p in paths])
+    metas = columns.metas
+    df = scoring.score_columns(columns)
+    df.insert(1, "source", [m["source"] for m in metas])
+    df.insert(2, "floor_plan_id", [m["floor_plan_id"] for m in metas])
+    df.insert(3, "variation", [m["variation"] for m in metas])
+    df["gave_up"] = [int(bool(m.get("gave_up", False))) for m in metas]  # never in an ergonomic mean
+    return df
 
 
 def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = None, progress: bool = True):
@@ -434,12 +454,11 @@ def score_run(run_dir: str | Path, *, workers: int = 1, scheduler: str | None = 
         raise EvalkitError(f"{run.layouts_dir}: no layouts; run `evalkit generate CONFIG` first")
     remove_leftovers(run.root, recursive=False, names=("scores.csv",))
     chunks = [files[i : i + 16] for i in range(0, len(files), 16)]
-    rows: list[dict] = []
+    parts = []
     with executor(workers, scheduler) as ex:
         for _, part in ex.imap(_score_files, chunks, desc="score", progress=progress):
-            rows.extend(part)
-    cols = ["id", "source", "floor_plan_id", "variation", *scoring.COLUMNS[1:], "gave_up"]
-    df = pd.DataFrame(rows, columns=cols).sort_values(["source", "floor_plan_id", "variation"], kind="stable")
+            parts.append(part)
+    df = pd.concat(parts, ignore_index=True).sort_values(["source", "floor_plan_id", "variation"], kind="stable")
     scoring.write_scores(df, run.scores_csv)
     manifest = read_manifest(run)
     manifest["score"] = {"layouts": len(df), "inputs": _hash_files([Path(f) for f in files])}

@@ -122,6 +122,19 @@ def test_take_reorders_whole_layouts(synthetic_file):
     assert cols.take(np.zeros(0, np.int64)).layouts() == []
 
 
+def test_concat_is_the_layouts_one_after_another(synthetic_file, tmp_path):
+    cols = read_columns(synthetic_file)
+    lays = cols.layouts()
+    parts = [cols.take(np.arange(a, b)) for a, b in ((0, 70), (70, 71), (71, 200))]
+    both = LayoutColumns.concat(parts)
+    assert both.layouts() == lays and both.metas == cols.metas
+    _assert_batches_equal(both.batch(), cols.batch())
+    for name in ("obj_start", "category", "boxes", "vert_start", "vertices", "raw_vertices"):
+        assert np.array_equal(getattr(both, name), getattr(cols, name)), name
+    assert np.array_equal(both.height, cols.height, equal_nan=True)
+    assert LayoutColumns.concat(parts[:1]) is parts[0]
+
+
 def test_read_layouts_is_the_bulk_path(synthetic_file, monkeypatch):
     calls = []
     monkeypatch.setattr(layout_bulk, "iter_layouts", lambda p: calls.append(p) or iter(()))
