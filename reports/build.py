@@ -227,7 +227,8 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     remove_leftovers(out)  # what a killed report left half-written
     cfg = run.config() if run.config_path.exists() else {}
 
-    scores = tables.with_gave_up(tables.read_scores(run), run)
+    layouts = tables.run_layouts(run)
+    scores = tables.with_gave_up(tables.read_scores(run), run, layouts)
     sets = tables.read_sets(run)
     order = tables._order(scores["source"])
     scores_src = tables.rel(run, run.scores_csv)
@@ -374,7 +375,7 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
                      "tables": geo_tabs})  # fmt: skip
 
     # categories
-    freq, cat_stats = tables.categories_by_source(run, order)
+    freq, cat_stats = tables.categories_by_source(run, order, layouts)
     _write_table(freq, out / "tables" / "category_frequencies.csv")
     _write_table(cat_stats, out / "tables" / "category_stats.csv")
     sections.append({"id": "categories", "title": "Categories and object counts",

@@ -84,18 +84,31 @@ def ergo_study_sets(scores: pd.DataFrame, sets: pd.DataFrame) -> pd.DataFrame:
     return _ergo_table(study_set_layouts(scores, sets), _order(scores["source"]))
 
 
-def gave_up_flags(run: RunFolder) -> dict[str, bool]:
-    """``meta.gave_up`` of every layout of the run, by layout id (False where a sampler has none)."""
-    flags: dict[str, bool] = {}
+def run_layouts(run: RunFolder) -> dict[str, list]:
+    """Every layouts file of the run as columns (:class:`evalkit.layout_bulk.LayoutColumns`), per
+    source in file order: read once for the tables that need the layouts (no Layout objects: at the
+    paper's scale, 46,000 of them took the report 20 s to build, twice)."""
+    from evalkit.layout_bulk import read_columns
+
+    out: dict[str, list] = {}
     for path in sorted(run.layouts_dir.rglob("*.jsonl")):
-        for lay in read_layouts(path):
-            flags[lay.id] = bool(lay.meta.get("gave_up", False))
+        out.setdefault(path.parent.name, []).append(read_columns(path))
+    return out
+
+
+def gave_up_flags(run: RunFolder, layouts: dict[str, list] | None = None) -> dict[str, bool]:
+    """``meta.gave_up`` of every layout of the run, by layout id (False where a sampler has none);
+    ``layouts``: :func:`run_layouts`, read here when not given."""
+    flags: dict[str, bool] = {}
+    for files in (run_layouts(run) if layouts is None else layouts).values():
+        for cols in files:
+            flags.update(zip(cols.ids, (bool(m.get("gave_up", False)) for m in cols.metas), strict=True))
     return flags
 
 
-def with_gave_up(scores: pd.DataFrame, run: RunFolder) -> pd.DataFrame:
+def with_gave_up(scores: pd.DataFrame, run: RunFolder, layouts: dict[str, list] | None = None) -> pd.DataFrame:
     """``scores`` with a ``gave_up`` column read from the layouts themselves."""
-    flags = gave_up_flags(run)
+    flags = gave_up_flags(run, layouts)
     missing = sorted(set(scores["id"]) - set(flags))
     if missing:
         raise EvalkitError(f"{run.scores_csv}: layout {missing[0]} is not in {run.layouts_dir}; rerun `evalkit score`")
@@ -138,24 +151,30 @@ def geometry_by_source(scores: pd.DataFrame, sets: pd.DataFrame | None, min_insi
     return pd.DataFrame(rows)
 
 
-def categories_by_source(run: RunFolder, sources: list[str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+def categories_by_source(run: RunFolder, sources: list[str],
+                         layouts: dict[str, list] | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:  # fmt: skip
     """Category frequencies of the furniture per source, the KL divergence of each source's
     distribution from the ground truth's (:func:`evalkit.metrics.categories.kl_divergence`), and
-    object counts."""
+    object counts; ``layouts``: :func:`run_layouts`, read here when not given."""
+    from evalkit.layout import CATEGORIES, ROLES
+
+    layouts = run_layouts(run) if layouts is None else layouts
+    furniture = np.array([c not in ROLES["opening"] for c in CATEGORIES])
     counts: dict[str, Counter] = {}
     per_layout: dict[str, list[int]] = {}
     for s in sources:
         c: Counter = Counter()
-        n_obj = []
-        for path in sorted((run.layouts_dir / s).glob("*.jsonl")):
-            lays = read_layouts(path)
-            if s == GROUND_TRUTH:
-                lays = lays[:1]  # the ground truth repeats one layout per variation
-            for lay in lays:
-                furn = [o.category for o in lay.objects if not o.is_opening]
-                c.update(furn)
-                n_obj.append(len(furn))
-        counts[s], per_layout[s] = c, n_obj
+        n_obj: list[int] = []
+        for cols in layouts.get(s, []):
+            if s == GROUND_TRUTH:  # the ground truth repeats one layout per variation
+                cols = cols.take(np.arange(min(len(cols), 1)))
+            cat = cols.category
+            keep = furniture[cat]
+            c.update(dict(zip(*(x.tolist() for x in np.unique(cat[keep], return_counts=True)), strict=True)))
+            kept = np.concatenate([[0], np.cumsum(keep)])
+            n_obj.extend((kept[cols.obj_start[1:]] - kept[cols.obj_start[:-1]]).tolist())
+        counts[s] = Counter({CATEGORIES[k]: v for k, v in c.items()})
+        per_layout[s] = n_obj
     cats = list(categories.FURNITURE)
     freq = pd.DataFrame({s: [counts[s][c] for c in cats] for s in sources}, index=cats)
     freq = freq.div(freq.sum(axis=0).replace(0, 1), axis=1)
