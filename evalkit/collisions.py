@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from evalkit import geometry
@@ -115,6 +116,17 @@ class CollisionReport:
     def colliding(self) -> torch.Tensor:
         """(B,) bool: the layout has at least one offending pair."""
         return self.count > 0
+
+    def worst(self) -> dict[int, tuple[int, int, float]]:
+        """Each colliding layout's pair ``(i, j, ratio)`` of the largest ratio (the first such pair
+        of :meth:`offending` where several tie), by layout index; one pass over all pairs."""
+        if not len(self.pairs):
+            return {}
+        pairs, ratio = self.pairs.cpu().numpy(), self.ratio.detach().cpu().numpy()
+        order = np.lexsort((-ratio, pairs[:, 0]))  # stable: ties keep the pairs' (i, j) order
+        first = order[np.r_[True, pairs[order[1:], 0] != pairs[order[:-1], 0]]]
+        return {int(b): (int(i), int(j), float(r)) for (b, i, j), r in zip(pairs[first].tolist(),
+                                                                           ratio[first].tolist(), strict=True)}
 
     def offending(self, layout: int) -> list[tuple[int, int, float]]:
         """The offending pairs ``(i, j, ratio)`` of one layout of the batch."""

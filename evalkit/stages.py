@@ -322,23 +322,21 @@ def check_source_metas(path: str | Path, metas: Sequence[dict], source: str) -> 
             raise InputError(path, line, *problem)
 
 
-def _read_run_layouts(run: RunFolder) -> dict[str, dict[str, list]]:
-    """source -> floor_plan_id -> layouts in variation order."""
+def _read_run_columns(run: RunFolder) -> dict[str, dict[str, Any]]:
+    """source -> floor_plan_id -> its layouts in variation order, as columns."""
     run.require(run.layouts_dir, "generate")
-    out: dict[str, dict[str, list]] = {}
+    out: dict[str, dict[str, Any]] = {}
     for source in run.sources():
-        per: dict[str, list] = {}
+        per: dict[str, Any] = {}
         for path in sorted((run.layouts_dir / source).glob("*.jsonl")):
-            lays = read_source_file(path, source)
-            if lays:
-                per[lays[0].meta["floor_plan_id"]] = lays
+            cols = read_source_columns(path, source)
+            per[cols.metas[0]["floor_plan_id"]] = cols
         out[source] = per
     return out
 
 
-def _describe_pair(layout, i: int, j: int, ratio: float) -> str:
-    a, b = layout.objects[i], layout.objects[j]
-    return f"{a.category}[{i}] x {b.category}[{j}] {ratio:.0%}"
+def _describe_pair(categories: Sequence[str], i: int, j: int, ratio: float) -> str:
+    return f"{categories[i]}[{i}] x {categories[j]}[{j}] {ratio:.0%}"
 
 
 def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress: bool = True) -> Any:
@@ -349,7 +347,6 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
     import torch
 
     from evalkit import collisions
-    from evalkit.layout import to_batch
 
     run = RunFolder(run_dir)
     manifest = read_manifest(run)
@@ -361,29 +358,31 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
         threshold = read_section(run.config_path, "filter")["threshold"]
     if threshold is None:
         threshold = collisions.THRESHOLD
-    data = _read_run_layouts(run)
+    data = _read_run_columns(run)
     remove_leftovers(run.root, recursive=False, names=("sets.csv",))
     sources = list(data)
     if GROUND_TRUTH not in data:
         raise EvalkitError(f"{run.root}: no ground-truth layouts")
     # one collision check per layout, batched
-    flat = [(s, fp, lay) for s in sources for fp, lays in data[s].items() for lay in lays]
+    from evalkit.layout import CATEGORIES
+    from evalkit.layout_bulk import LayoutColumns
+
+    every = LayoutColumns.concat([cols for s in sources for cols in data[s].values()])
     verdict: dict[str, tuple[int, str]] = {}
     with torch.no_grad():
-        for start in range(0, len(flat), 1024):
-            chunk = flat[start : start + 1024]
-            rep = collisions.check(to_batch([lay for _, _, lay in chunk]), threshold)
-            for b, (_, _, lay) in enumerate(chunk):
-                off = rep.offending(b)
-                worst = max(off, key=lambda t: t[2]) if off else None
-                verdict[lay.id] = (len(off), _describe_pair(lay, *worst) if worst else "")
+        for start in range(0, len(every), 1024):
+            rep = collisions.check(every.batch(start, start + 1024), threshold)
+            worst = rep.worst()
+            for b, n in enumerate(rep.count.tolist()):
+                k = start + b
+                desc = ""
+                if n:
+                    cats = [CATEGORIES[c] for c in every.category[every.obj_start[k] : every.obj_start[k + 1]]]
+                    desc = _describe_pair(cats, *worst[b])
+                verdict[every.ids[k]] = (n, desc)
+    per_source = {s: [sum(verdict[i][0] > 0 for cols in data[s].values() for i in cols.ids),
+                      sum(len(cols) for cols in data[s].values())] for s in sources}  # with an intersection, all
     rows = []
-    per_source = {s: [0, 0] for s in sources}  # layouts with an intersection, layouts
-    for s in sources:
-        for lays in data[s].values():
-            for lay in lays:
-                per_source[s][1] += 1
-                per_source[s][0] += verdict[lay.id][0] > 0
     variations = manifest["generate"]["variations"]
     # sources marked `filter = false` (the study's sentinel, say) are scored but do not discard sets
     judged = [s for s in sources if s not in set(manifest["generate"].get("not_in_sets", []))]
@@ -391,15 +390,15 @@ def filter_sets(run_dir: str | Path, *, threshold: float | None = None, progress
         for v in range(variations):
             reason, bad_src, pair = "", "", ""
             for s in judged:
-                lays = data[s].get(fp)
-                if lays is None or v >= len(lays):
+                cols = data[s].get(fp)
+                if cols is None or v >= len(cols):
                     reason, bad_src = "missing", s
                     break
-                n, desc = verdict[lays[v].id]
+                n, desc = verdict[cols.ids[v]]
                 if n:
                     reason, bad_src, pair = "intersection", s, desc
                     break
-                if lays[v].meta.get("gave_up"):
+                if cols.metas[v].get("gave_up"):
                     reason, bad_src = "gave-up", s
                     break
             rows.append({"set_id": set_id(fp, v), "floor_plan_id": fp, "variation": v, "kept": int(not reason),

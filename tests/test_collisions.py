@@ -87,3 +87,21 @@ def test_batched_reports_keep_layouts_apart():
     assert rep.count.tolist() == [0, 1, 0]
     assert rep.pairs.tolist() == [[1, 0, 1]]
     assert rep.offending(0) == [] and rep.offending(1)[0][:2] == (0, 1)
+
+
+def test_worst_pair_of_each_layout_is_the_first_largest_of_its_offending_pairs():
+    from evalkit.datasets import synthetic
+    from evalkit.layout import to_batch
+
+    lays = synthetic.generate("bedroom", 300, split="val", seed=5)
+    # two equal dressers on one spot: a tie, which goes to the first pair
+    lays.append(room(*(Object("dresser", 0, 0, 1.0, 0.5, FACE_UP) for _ in range(3)), id="tie"))
+    rep = collisions.check(to_batch(lays))
+    worst = rep.worst()
+    colliding = [b for b, n in enumerate(rep.count.tolist()) if n]
+    assert len(colliding) > 30 and sorted(worst) == colliding
+    for b in colliding:
+        off = rep.offending(b)
+        assert worst[b] == max(off, key=lambda t: t[2])
+    assert worst[len(lays) - 1][:2] == (0, 1)
+    assert collisions.check(to_batch([room(id="empty")])).worst() == {}
