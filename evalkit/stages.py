@@ -180,6 +180,15 @@ def generate(config_path: str | Path, *, folder: str | Path | None = None, worke
         return _generate(cfg, ex, progress)
 
 
+def even_chunks(n: int, most: int) -> list[tuple[int, int]]:
+    """``[start, stop)`` of the fewest chunks of at most ``most`` that cover ``n`` items, their sizes
+    within one of each other: 289 floor plans in items of 48 are 7 items of 41-42, not six of 48
+    and one of 1 (a decode of one floor plan's variations costs as many steps as one of 48)."""
+    k = -(-n // most) if n else 0
+    bounds = [n * i // k for i in range(k + 1)] if k else [0]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
+
+
 def _generate(cfg, executor, progress: bool) -> RunFolder:
     from evalkit import datasets, samplers
     from evalkit.executor import worker_state
@@ -249,9 +258,9 @@ def _generate(cfg, executor, progress: bool) -> RunFolder:
     for src, opts, seed in specs:
         todo = [c for c in conditions if not run.layouts_path(src.name, c.id).exists()]
         jobs += [
-            _Job(src.name, src.sampler, opts, cfg.data, tuple(todo[i : i + cfg.batch]), cfg.variations, seed,
-                 tuple(str(run.layouts_path(src.name, c.id)) for c in todo[i : i + cfg.batch]))
-            for i in range(0, len(todo), cfg.batch)
+            _Job(src.name, src.sampler, opts, cfg.data, tuple(todo[a:b]), cfg.variations, seed,
+                 tuple(str(run.layouts_path(src.name, c.id)) for c in todo[a:b]))
+            for a, b in even_chunks(len(todo), cfg.batch)
         ]  # fmt: skip
         done_before += len(conditions) - len(todo)
     names = sorted({job.source for job in jobs})

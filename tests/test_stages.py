@@ -349,3 +349,17 @@ def test_report_readers_keep_labels_as_text_and_check_the_study_tables(tmp_path)
     (run.results_dir / "realism.csv").write_text("method,ci_low\nx,0\n")
     with pytest.raises(InputError, match=r"realism.csv:1: missing columns realism, ci_high"):
         tables.read_study(run)
+
+
+def test_work_items_are_the_fewest_of_at_most_batch_floor_plans_and_even():
+    from evalkit.stages import even_chunks
+
+    for n in range(0, 120):
+        for most in (1, 2, 5, 24, 48):
+            chunks = even_chunks(n, most)
+            assert [a for a, _ in chunks[1:]] == [b for _, b in chunks[:-1]]  # contiguous
+            assert (chunks[0][0], chunks[-1][1]) == (0, n) if n else chunks == []
+            sizes = [b - a for a, b in chunks]
+            assert len(chunks) == -(-n // most) and max(sizes, default=0) <= most
+            assert max(sizes, default=0) - min(sizes, default=0) <= 1
+    assert even_chunks(289, 48)[-1] == (247, 289)
