@@ -31,7 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--frames", type=count_up_to(3600),  # evalkit.render.batch.MAX_FRAMES
                    help="frames per orbit (default 36)")
     p.add_argument("--size", type=_even_size, nargs="+", dest="sizes", metavar="PX",
-                   help="square frame sizes; the first is the primary (default 256 512)")  # fmt: skip
+                   help="square frame sizes; the first is the primary (default 256 512); a size that "
+                   "divides a larger one is made from that one's frames, averaged")  # fmt: skip
     p.add_argument("--elevation", type=float, help="camera elevation in degrees (default 45)")
     p.add_argument("--fov", type=float, help="vertical field of view in degrees (default 35)")
     p.add_argument("--fps", type=float, help="video frame rate (default 12)")
