@@ -348,6 +348,7 @@ _EPS = np.finfo(np.float64).eps
 
 _PLANS: dict[bytes, np.ndarray] = {}  # a floor plan's vertices as read (bytes) -> checked, counter-clockwise
 _PLANS_KEPT = 1 << 16
+_PLANS_PER_FILE = 1024  # larger files are checked whole, not plan by plan
 
 
 def _checked_plans(raw: np.ndarray, start: np.ndarray, n_vert: np.ndarray) -> np.ndarray:
@@ -358,23 +359,33 @@ def _checked_plans(raw: np.ndarray, start: np.ndarray, n_vert: np.ndarray) -> np
     Each distinct plan is checked once per process: the 20 variations of a floor plan share it in
     each of a run's source files, and small files pay numpy's fixed costs (a run's 2,000 files:
     most of a report's reading)."""
+    if len(n_vert) > _PLANS_PER_FILE:  # a large file: one vectorised check costs less than the lookups
+        return _check_plans(raw, start, n_vert)
     bounds = start.tolist()
     keys = [raw[a:b].tobytes() for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-    found: dict[bytes, np.ndarray | None] = {}
+    found = [_PLANS.get(k) for k in keys]
     first: dict[bytes, int] = {}
-    for i, k in enumerate(keys):
-        if k not in found:
-            found[k], first[k] = _PLANS.get(k), i
-    new = [k for k, v in found.items() if v is None]
-    if new:
-        counts = n_vert[[first[k] for k in new]]
-        rows = np.concatenate([np.arange(bounds[first[k]], bounds[first[k] + 1]) for k in new])
-        checked, at = _check_plans(raw[rows], _starts(counts), counts), _starts(counts).tolist()
-        found.update((k, checked[at[j] : at[j + 1]]) for j, k in enumerate(new))
-        if len(_PLANS) + len(new) > _PLANS_KEPT:
-            _PLANS.clear()
-        _PLANS.update((k, found[k]) for k in new)
-    return np.concatenate([found[k] for k in keys]) if keys else raw.copy()
+    for i, (k, f) in enumerate(zip(keys, found, strict=True)):
+        if f is None and k not in first:
+            first[k] = i
+    if first:
+        idx = np.fromiter(first.values(), np.int64, len(first))
+        counts = n_vert[idx]
+        at = _starts(counts)
+        rows = np.arange(int(at[-1])) + np.repeat(start[idx] - at[:-1], counts)
+        checked = _check_plans(raw[rows], at, counts)
+        fresh = _remember(list(first), checked, at.tolist())
+        found = [fresh[k] if f is None else f for k, f in zip(keys, found, strict=True)]
+    return np.concatenate(found) if keys else raw.copy()
+
+
+def _remember(keys: list[bytes], checked: np.ndarray, bounds: list[int]) -> dict[bytes, np.ndarray]:
+    """Keep each plan's checked vertices (rows ``bounds[i]:bounds[i + 1]`` of ``checked``)."""
+    fresh = {k: checked[a:b] for k, a, b in zip(keys, bounds[:-1], bounds[1:], strict=True)}
+    if len(_PLANS) + len(fresh) > _PLANS_KEPT:
+        _PLANS.clear()
+    _PLANS.update(fresh)
+    return fresh
 
 
 def _check_plans(raw: np.ndarray, start: np.ndarray, n_vert: np.ndarray) -> np.ndarray:

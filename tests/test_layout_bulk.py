@@ -135,6 +135,28 @@ def test_concat_is_the_layouts_one_after_another(synthetic_file, tmp_path):
     assert LayoutColumns.concat(parts[:1]) is parts[0]
 
 
+def test_floor_plans_checked_once_read_alike_in_every_file(tmp_path, monkeypatch):
+    # a run's source files share their floor plans: each distinct plan is checked once per process
+    monkeypatch.setattr(layout_bulk, "_PLANS", {})
+    checks = []
+    inner = layout_bulk._check_plans
+    monkeypatch.setattr(layout_bulk, "_check_plans", lambda *a: checks.append(len(a[2])) or inner(*a))
+    cw = FloorPlan(((0, 0), (0, 5), (5, 5), (5, 0)))  # clockwise in the file, counter-clockwise read
+    plans = [cw, L_SHAPE, FloorPlan.rectangle(3.0, 4.0)]
+    files = []
+    for k in range(3):
+        lays = [Layout(f"f{k}/{v}", "bedroom", plans[(k + v) % 3] if v < 4 else plans[k],
+                       (Object("bed", 1, 1, 1.6, 2.0, 0.0),)) for v in range(20)]  # fmt: skip
+        files.append(write_layouts(tmp_path / f"f{k}.jsonl", lays))
+    for path in files + files:
+        _same(path, bulk_taken=True)
+    assert sum(checks) == 3  # three distinct plans, each checked once, however many files hold them
+    bad = room(plan=FloorPlan(((0, 0), (2, 2), (0, 2), (2, 0))), id="bow-tie")  # crosses itself
+    good = write_layouts(tmp_path / "mixed.jsonl", [bad, *read_layouts(files[0])[:2]])
+    kind, message = _same(good, bulk_taken=False)
+    assert kind == "error" and "floor_plan" in message
+
+
 def test_read_layouts_is_the_bulk_path(synthetic_file, monkeypatch):
     calls = []
     monkeypatch.setattr(layout_bulk, "iter_layouts", lambda p: calls.append(p) or iter(()))
