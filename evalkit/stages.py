@@ -287,20 +287,11 @@ def _generate(cfg, executor, progress: bool) -> RunFolder:
 # ---------------------------------------------------------------------------------------------- filter
 
 
-def read_source_file(path: str | Path, source: str) -> list:
-    """The layouts of one ``layouts/<source>/<floor plan>.jsonl``, with the identity generate gives
-    them checked (``meta.source`` is the folder's source, one ``meta.floor_plan_id`` per file,
-    ``meta.variation`` counting from 0); a file that breaks it is one line naming file, line and field."""
-    from evalkit.layout import read_layouts
-
-    layouts = read_layouts(path)
-    check_source_metas(path, [lay.meta for lay in layouts], source)
-    return layouts
-
-
 def read_source_columns(path: str | Path, source: str):
-    """:func:`read_source_file` as columns (:class:`evalkit.layout_bulk.LayoutColumns`), for the
-    stages that need the numbers only."""
+    """The layouts of one ``layouts/<source>/<floor plan>.jsonl`` as columns
+    (:class:`evalkit.layout_bulk.LayoutColumns`), with the identity generate gives them checked
+    (``meta.source`` is the folder's source, one ``meta.floor_plan_id`` per file,
+    ``meta.variation`` counting from 0); a file that breaks it is one line naming file, line and field."""
     from evalkit.layout_bulk import read_columns
 
     columns = read_columns(path)
@@ -309,7 +300,7 @@ def read_source_columns(path: str | Path, source: str):
 
 
 def check_source_metas(path: str | Path, metas: Sequence[dict], source: str) -> None:
-    """The identity generate gives the layouts of one source file (see :func:`read_source_file`)."""
+    """The identity generate gives the layouts of one source file (see :func:`read_source_columns`)."""
     from evalkit.errors import InputError
 
     hint = "; generate writes it: remove the file and rerun `evalkit generate`"
