@@ -163,17 +163,16 @@ def categories_by_source(run: RunFolder, sources: list[str],
     counts: dict[str, Counter] = {}
     per_layout: dict[str, list[int]] = {}
     for s in sources:
-        c: Counter = Counter()
+        c = np.zeros(len(CATEGORIES), np.int64)
         n_obj: list[int] = []
         for cols in layouts.get(s, []):
             if s == GROUND_TRUTH:  # the ground truth repeats one layout per variation
                 cols = cols.take(np.arange(min(len(cols), 1)))
-            cat = cols.category
-            keep = furniture[cat]
-            c.update(dict(zip(*(x.tolist() for x in np.unique(cat[keep], return_counts=True)), strict=True)))
+            keep = furniture[cols.category]
+            c += np.bincount(cols.category[keep], minlength=len(CATEGORIES))
             kept = np.concatenate([[0], np.cumsum(keep)])
             n_obj.extend((kept[cols.obj_start[1:]] - kept[cols.obj_start[:-1]]).tolist())
-        counts[s] = Counter({CATEGORIES[k]: v for k, v in c.items()})
+        counts[s] = Counter(dict(zip(CATEGORIES, c.tolist(), strict=True)))
         per_layout[s] = n_obj
     cats = list(categories.FURNITURE)
     freq = pd.DataFrame({s: [counts[s][c] for c in cats] for s in sources}, index=cats)

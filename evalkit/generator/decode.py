@@ -764,8 +764,11 @@ class _Book:
         self.hot: set[int] = set()  # groups a layout of which restarted
         self.newly_hot: list[int] = []  # ... since the queue last moved their waiting jobs forward
 
-    def restarted(self, slots: _Slots, job: int, attempt: int, rejected: int) -> None:
+    def restarted(self, slots: _Slots, job: int, attempt: int, rejected: int, group: int) -> None:
         self.restarts.setdefault(job, {})[attempt] = rejected
+        if group not in self.hot:
+            self.hot.add(group)
+            self.newly_hot.append(group)
         self._settle(slots, job)
 
     def finished(self, slots: _Slots, job: int, attempt: int, result: JobResult) -> None:
@@ -1121,10 +1124,7 @@ def _end_attempts(slots: _Slots, idx: torch.Tensor, start: torch.Tensor, options
                 book.draw_first.add((int(slots.group[s_]), int(slots.job_key[s_])))
             else:
                 book.dead_end(slots, s_, p)
-        book.restarted(slots, j, a, int(slots.rejected[s_]))
-        if int(slots.group[s_]) not in book.hot:
-            book.hot.add(int(slots.group[s_]))
-            book.newly_hot.append(int(slots.group[s_]))
+        book.restarted(slots, j, a, int(slots.rejected[s_]), int(slots.group[s_]))
         if int(slots.job[s_]) == FREE:  # the layout was made by a later attempt that had finished
             continue
         if book.highest[j] > a:  # the next attempt is under way in another slot
