@@ -2,7 +2,7 @@
 off: 1,000 room-conditioned layouts (50 synthetic validation floor plans x 20 variations) from the
 same model, all four in one run, alternating.
 
-    .venv/bin/python benchmarks/sampling.py [--checkpoint demo-full] [--rooms 50] [--n 20]
+    .venv/bin/python benchmarks/sampling.py [--checkpoint demo-full] [--rooms 50] [--n 20] [--resample object]
 
 Targets: checked at most 1.3x the cost of unchecked (the paper: 1.653 s vs 0.027 s per layout,
 61x); prefix sharing changes no layout (checked here token for token) and saves time in both.
@@ -39,11 +39,13 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3, help="runs of each, alternating; the fastest counts")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--resample", default="object", choices=("object", "category"),
+                    help="what replaces a rejected object (the sampler's resample option)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     conditions = [lay.condition() for lay in synthetic.generate("bedroom", args.rooms, split="val", seed=0)]
     samplers = {(check, share): LayoutEnhancerSampler(args.checkpoint, intersection_check=check,
-                                                      batch_size=args.batch_size)
+                                                      batch_size=args.batch_size, resample=args.resample)
                 for check in (False, True) for share in (False, True)}  # fmt: skip
     for (_, share), smp in samplers.items():
         smp.options = dataclasses.replace(smp.options, share_prefixes=share)
@@ -56,7 +58,7 @@ def main() -> None:
     print(
         f"model: {args.checkpoint} ({cfg.n_layer} layers x {cfg.n_embd}, room "
         f"{'floor plan' if cfg.floor_plan else 'tokens'}); {args.rooms} floor plans x {args.n} = "
-        f"{args.rooms * args.n} layouts, {args.batch_size} decoded side by side"
+        f"{args.rooms * args.n} layouts, {args.batch_size} decoded side by side; resample = {args.resample}"
     )
     best: dict[tuple[bool, bool], float] = {}
     layouts: dict[tuple[bool, bool], list] = {}

@@ -22,6 +22,9 @@ draw after each further failure — decode side by side in copies of the slot, a
 draw order that passes wins, with the stream's counter set as if they had been tried in turn.
 Likewise a layout that restarted decodes its next attempt in a spare slot while the current one
 runs: the first attempt in order that does not restart is the layout, as if they had run in turn.
+With ``resample = "object"`` (the default) only the first object tried at a place is arg-max; the
+objects that replace it draw their attributes, so they are nobody's function of their category:
+the memo holds for that first candidate only, and failing slots do not fork.
 
 Variations of one floor plan share their work. Slots of one group (jobs that differ only in their
 random stream) that hold the very same tokens are fed once per step, the others taking a copy of
@@ -81,6 +84,12 @@ class DecodeOptions:
     objects after it keep arg-max attributes); ``repeat``:
     nothing (with arg-max attributes a restart then often walks into the same dead end: the first
     objects' places are functions of their categories);
+    ``resample``: what a rejected object is replaced by — ``object``: a new object, its category
+    drawn from the same distribution and, since arg-max attributes would put the same category in
+    the same place again, its attributes drawn from the model's distribution (nucleus, ``top_p``);
+    the first object tried at each place keeps arg-max attributes; ``category``: a new category
+    only, the attributes staying arg-max (a category that failed at a place fails there again, so
+    each failure there takes a category away from the layout);
     ``share_prefixes``: compute what variations of one floor plan share once (no layout changes;
     off only to measure what it saves).
     """
@@ -91,6 +100,7 @@ class DecodeOptions:
     max_attempts: int = 20
     max_restarts: int = 20
     restart: str = "avoid"
+    resample: str = "object"
     threshold: float = collisions.THRESHOLD
     min_inside: float = collisions.MIN_INSIDE
     slots: int = 256
@@ -145,6 +155,7 @@ class DecodeStats:
     shared_prefixes: int = 0  # slots that started from a copy of their floor plan's decoded prefix
     shared_rows: int = 0  # objects copied from another variation or attempt instead of decoded
     dead_ends: int = 0  # objects a restarted attempt left as dead ends for the attempts after it
+    replacements: int = 0  # objects that replaced a rejected one and drew their attributes (resample = "object")
     first_drawn: int = 0  # attempts that drew their first object's attributes (one before backed up to it)
     promoted: int = 0  # waiting layouts moved to the front of the queue (a variation of theirs restarted)
     compactions: list[int] = field(default_factory=list)
@@ -270,6 +281,10 @@ class _Slots:
         # the attempt draws its first object's attributes (an earlier one backed up to it): that object
         # is no function of its category, so the memo, the shared rows and speculation skip its place
         self.draw_first = torch.zeros(n, dtype=torch.bool)
+        # the object being decoded replaces a rejected one and draws its attributes (resample =
+        # "object"), and whether the object accepted last did: neither is a function of its category
+        self.drawing = torch.zeros(n, dtype=torch.bool)
+        self.drawn_last = torch.zeros(n, dtype=torch.bool)
         self.group = torch.zeros(n, dtype=torch.long)  # jobs of one group decode the same sequences alike
         self.vertices = torch.zeros(n, v_max, 2)
         self.centre = torch.zeros(n, 2, dtype=torch.float64)
@@ -490,9 +505,10 @@ def _advance(slots: _Slots, cache: KVCache, a: torch.Tensor, q: torch.Tensor, lg
     row_cat = slots.seq[a, (q // tk.ROW) * tk.ROW]
     furn_attr = ~forced & ~is_cat & _FURNITURE[row_cat]
     first_row = (q // tk.ROW) * tk.ROW == slots.prefix_len[a]
-    use_argmax = furn_attr & ~(slots.draw_first[a] & first_row) if options.attributes == "argmax" \
-        else torch.zeros_like(furn_attr)  # fmt: skip
+    use_argmax = furn_attr & ~(slots.draw_first[a] & first_row) & ~slots.drawing[a] \
+        if options.attributes == "argmax" else torch.zeros_like(furn_attr)  # fmt: skip
     need_draw = ~forced & ~use_argmax
+    stats.replacements += int((furn_attr & slots.drawing[a] & (q % tk.ROW == 1)).sum())
     allowed = torch.where(is_cat.unsqueeze(1), _categories_allowed(slots, a), values_ok)
     tok = torch.where(forced, slots.prefix[a, q.clamp(max=tk.SEQ_LEN)], torch.zeros_like(q))
     if use_argmax.any():
@@ -513,7 +529,7 @@ def _advance(slots: _Slots, cache: KVCache, a: torch.Tensor, q: torch.Tensor, lg
         first = at_prefix & is_cat
         if first.any():
             slots.failed[a[first]] = book.known_at(slots, a[first], q[first])
-        hit = is_cat & (tok != tk.STOP) & slots.failed[a, tok.clamp(max=tk.VOCAB_SIZE - 1)]
+        hit = is_cat & (tok != tk.STOP) & slots.failed[a, tok.clamp(max=tk.VOCAB_SIZE - 1)] & ~slots.drawing[a]
         if hit.any():
             stats.known_repeats += int(hit.sum())
             _after_failure(slots, a[hit], q[hit], options, stats, book)
@@ -585,7 +601,7 @@ class _Shared:
         if not self.rows_on:
             return
         ended = (q % tk.ROW == 0) & (q - tk.ROW >= P) & (slots.job[a] >= 0) & ~(slots.draw_first[a] & (q - tk.ROW == P))
-        ended &= _FURNITURE[slots.seq[a, (q - tk.ROW).clamp_min(0)]]
+        ended &= _FURNITURE[slots.seq[a, (q - tk.ROW).clamp_min(0)]] & ~slots.drawn_last[a]
         for n in ended.nonzero().squeeze(-1).tolist():
             s_, g, p = int(a[n]), int(slots.group[a[n]]), int(q[n])
             key = (g, slots.seq[s_, : p - tk.ROW + 1].numpy().tobytes())
@@ -605,6 +621,7 @@ class _Shared:
         c = slots.seq[a, q]
         cand = (q % tk.ROW == 0) & (slots.length[a] == q + 1) & (slots.job[a] >= 0) & _FURNITURE[c]
         cand &= ~(slots.draw_first[a] & (q == slots.prefix_len[a]))  # a drawn first object is nobody's
+        cand &= ~slots.drawing[a]  # nor is a drawn replacement
         cand &= q + tk.ROW < tk.SEQ_LEN
         hit, found = [], []
         for n in cand.nonzero().squeeze(-1).tolist():
@@ -692,6 +709,7 @@ def _assign(slots: _Slots, where: torch.Tensor, jobs: list[Job], ids: list[int],
         slots.failed[s] = False
         slots.dead[s] = False
         slots.draw_first[s] = False
+        slots.drawing[s] = slots.drawn_last[s] = False
         slots.group[s] = group
         if job.fixed_boxes is not None and len(job.fixed_boxes):
             k = len(job.fixed_boxes)
@@ -732,7 +750,8 @@ def _room_from_row(slots: _Slots, idx: torch.Tensor, lo: torch.Tensor, span: tor
 class _Chain:
     """Speculative retries of one slot's object: the candidates its random stream would give next,
     in draw order, each ``(kind, fork slot or -1, category, draw counter after it)`` with kind
-    ``cand`` (decoded in a fork), ``known`` (a category that already failed here) or ``stop``."""
+    ``cand`` (decoded in a fork), ``known`` (a category that already failed here) or ``stop``; with
+    drawn replacements the counter after a candidate is past its attributes' draws too."""
 
     pos: int
     items: list[tuple[str, int, int, int]]
@@ -845,6 +864,8 @@ class _Book:
 def _new_attempt(slots: _Slots, idx: torch.Tensor, attempt: torch.Tensor, book: _Book) -> None:
     """Reset the slots ``idx`` to the start of the given attempts (right after the prefix)."""
     slots.attempt[idx] = attempt
+    slots.drawing[idx] = False
+    slots.drawn_last[idx] = False
     slots.draw_first[idx] = torch.tensor([(int(slots.group[s_]), int(slots.job_key[s_])) in book.draw_first
                                           for s_ in idx.tolist()], dtype=torch.bool)  # fmt: skip
     book.stats.first_drawn += int(slots.draw_first[idx].sum())
@@ -918,7 +939,8 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
             slots.job[forks] = FREE
             continue
         failures, winner, end = 1, None, chain.items[-1][3]  # (never at a drawn first object)
-        slots.failed[s_, c_] = True
+        if not slots.drawing[s_]:  # an arg-max candidate: its category fails here whenever drawn
+            slots.failed[s_, c_] = True
         for kind, f, c, after in chain.items:
             if kind == "cand" and passed[f]:
                 winner = ("fork", f, after)
@@ -927,7 +949,8 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
                 winner = ("stop", -1, after)
                 break
             failures += 1
-            slots.failed[s_, c] = True
+            if options.resample == "category":
+                slots.failed[s_, c] = True
         slots.job[[g for g in forks if winner is None or g != winner[1]]] = FREE
         if winner is None:  # every candidate failed: the slot goes on as after the last of them
             slots.rejected[s_] += failures - 1
@@ -953,6 +976,7 @@ def _accept_or_reject(slots: _Slots, cache: KVCache, idx: torch.Tensor, options:
     bad = idx[normal]
     if len(bad):
         known = normal & ~(slots.draw_first[idx] & (start == slots.prefix_len[idx]))  # a drawn one says nothing
+        known &= ~slots.drawing[idx]
         slots.failed[idx[known], cat[known]] = True
         retry.extend(_after_failure(slots, bad, start[normal], options, stats, book))
     if may_fork and options.attributes == "argmax" and retry:
@@ -992,6 +1016,8 @@ def _accept(slots: _Slots, ok: torch.Tensor, box: torch.Tensor, cat: torch.Tenso
     slots.boxes[ok, c] = box
     slots.cats[ok, c] = cat
     slots.count[ok] += 1
+    slots.drawn_last[ok] = slots.drawing[ok]
+    slots.drawing[ok] = False
     slots.fails[ok] = 0
     slots.failed[ok] = book.known_at(slots, ok, slots.length[ok])
     slots.dead[ok] = book.dead_at(slots, ok, slots.length[ok])
@@ -1000,13 +1026,18 @@ def _accept(slots: _Slots, ok: torch.Tensor, box: torch.Tensor, cat: torch.Tenso
 def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], options: DecodeOptions,
                chains: dict[int, _Chain]) -> None:  # fmt: skip
     """Give slots that are retrying an object forks for the candidates their streams would draw
-    next if the current one fails (drawn now, from the same counters, in the same order)."""
+    next if the current one fails (drawn now, from the same counters, in the same order). With
+    drawn replacements (``resample = "object"``) every candidate after the current one draws its
+    attributes: one draw for the category and five for the attributes, so candidate j's category
+    comes ``6 j`` draws after the first's (and the first's after the current object's attributes,
+    when it draws them)."""
     free = (slots.job == FREE).nonzero().squeeze(-1).tolist()
     retry = [(s_, p) for s_, p in retry if slots.fixed[s_] and int(slots.job[s_]) >= 0
              and not (slots.draw_first[s_] and p == int(slots.prefix_len[s_]))]  # a drawn first object draws more
     if not free or not retry:
         return
     _, _, cat_fixed = _allowed_tables()
+    replace = options.resample == "object"
     per = max(1, len(free) // len(retry))
     for n, (s_, pos) in enumerate(retry):
         budget = min(per, len(free)) if n < len(retry) - 1 else len(free)
@@ -1014,11 +1045,17 @@ def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], opti
         if budget <= 0 or assumed > options.max_attempts:
             continue
         k = options.max_attempts + 1 - assumed  # draws before the failures would force a restart
-        u, counters = _next_uniforms(slots, torch.tensor([s_]), k)
-        counters = counters[0]
+        if replace:
+            first = int(slots.draws[s_]) + (tk.ROW - 1 if bool(slots.drawing[s_]) else 0)
+            counters = np.uint64(first) + np.arange(k, dtype=np.uint64) * np.uint64(tk.ROW)
+            u = torch.from_numpy(uniform(np.full(k, slots.keys[s_], dtype=np.uint64), counters))[None]
+        else:
+            u, counters = _next_uniforms(slots, torch.tensor([s_]), k)
+            counters = counters[0]
         allowed = (cat_fixed & ~slots.dead[s_]).unsqueeze(0)
         cand = nucleus(slots.cat_logits[s_ : s_ + 1], allowed, options.top_p, u)[0].tolist()
-        seen = set(slots.failed[s_].nonzero().squeeze(-1).tolist()) | {int(slots.seq[s_, pos])}
+        # categories that failed here are known failures only for arg-max objects
+        seen = set() if replace else set(slots.failed[s_].nonzero().squeeze(-1).tolist()) | {int(slots.seq[s_, pos])}
         items: list[tuple[str, int, int, int]] = []
         for j, c in enumerate(cand):
             after = int(counters[j]) + 1
@@ -1037,8 +1074,12 @@ def _speculate(slots: _Slots, cache: KVCache, retry: list[tuple[int, int]], opti
                 slots.length[f] = pos + 1
                 slots.job[f] = FORK
                 slots.draws[f] = np.uint64(after)
+                if replace:  # a replacement: it draws its five attributes, and the next candidate follows them
+                    slots.drawing[f] = True
+                    after += tk.ROW - 1
+                else:
+                    seen.add(c)
                 items.append(("cand", f, c, after))
-                seen.add(c)
             assumed += 1
             if assumed > options.max_attempts:
                 break
@@ -1073,12 +1114,14 @@ def _after_failure(slots: _Slots, bad: torch.Tensor, start: torch.Tensor, option
     variations.
     """
     known_repeat = options.attributes == "argmax"
+    replace = options.attributes == "argmax" and options.resample == "object"  # failed objects' successors draw
     retry: list[tuple[int, int]] = []  # slots now decoding a fresh candidate object: (slot, position)
     begin = torch.zeros(len(bad), dtype=torch.bool) if begin is None else begin
     live = slots.job[bad] >= 0  # a slot dropped meanwhile (its layout was made) has nothing left to do
     bad, start, begin = bad[live], start[live], begin[live]
     while len(bad):
         c = bad[~begin]
+        slots.drawing[c] = replace
         stats.rejected += len(c)
         slots.rejected[c] += 1
         slots.fails[c] += 1
@@ -1094,6 +1137,8 @@ def _after_failure(slots: _Slots, bad: torch.Tensor, start: torch.Tensor, option
         pos = torch.where(begin, slots.prefix_len[bad], start)
         logits = torch.where(begin.unsqueeze(1), slots.prefix_logits[bad], slots.cat_logits[bad])
         tok, repeats, spent = _redraw(slots, bad, pos, logits, options, slots.fails[bad] if known_repeat else None)
+        if replace:  # the first candidate was a known failure: the one drawn after it is a replacement
+            slots.drawing[bad[repeats > 0]] = True
         slots.rejected[bad] += repeats
         slots.fails[bad] += repeats
         stats.rejected += int(repeats.sum())
@@ -1151,8 +1196,11 @@ def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.T
     allowed = torch.where(is_cat.unsqueeze(1), _categories_allowed(slots, idx), values_ok)
     R = len(idx)
     k = torch.ones(R, dtype=torch.long)
+    drawing = slots.drawing[idx] if options.resample == "object" else torch.zeros(R, dtype=torch.bool)
     if fails is not None:
         k = torch.where(is_cat, options.max_attempts + 1 - fails, k).clamp_min(1)  # draws the attempt has left
+        if options.resample == "object":  # only an arg-max candidate can be a known failure: the first
+            k = torch.where(drawing, torch.ones_like(k), k.clamp(max=2))
     K = int(k.max())
     u, _ = _next_uniforms(slots, idx, K)
     cand = nucleus(logits, allowed, options.top_p, u)  # (R, K)
@@ -1161,6 +1209,9 @@ def _redraw(slots: _Slots, idx: torch.Tensor, pos: torch.Tensor, logits: torch.T
         m, spent = torch.zeros(R, dtype=torch.long), torch.zeros(R, dtype=torch.bool)
     else:
         known = is_cat.unsqueeze(1) & (cand != tk.STOP) & slots.failed[idx].gather(1, cand)
+        if options.resample == "object":
+            known[:, 1:] = False
+            known &= ~drawing.unsqueeze(1)
         take = ~known & (torch.arange(K).unsqueeze(0) < k.unsqueeze(1))
         spent = ~take.any(1)
         m = torch.where(spent, k - 1, take.to(torch.uint8).argmax(1))

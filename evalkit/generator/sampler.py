@@ -7,7 +7,10 @@ generated. Unconditional: the room, its openings and its furniture are all gener
 roll-back); each (condition, variation) has its own random stream derived from the seed.
 
 With the check on, an object that breaks the intersection rule (or lies less than 80 % inside the
-room) is rolled back and its category drawn again from the same nucleus; after ``max_attempts``
+room) is rolled back and replaced: its category is drawn again from the same nucleus and, with
+``resample = "object"`` (the default), the replacement's attributes are drawn from the model's
+distribution rather than taken at arg-max, which would put the same category back in the same place
+(``"category"`` keeps them arg-max, as the reference implementation does); after ``max_attempts``
 failures of one object the layout restarts (shared/FORMATS.md §1). A restart does not walk into the
 dead end of the attempt before it (``restart = "avoid"``): the last object that attempt had placed
 is not drawn again after the same tokens (with arg-max attributes the first objects' places are
@@ -52,7 +55,8 @@ class LayoutEnhancerSampler:
     ``argmax`` (default) or ``nucleus`` for the furniture's attributes; ``intersection_check``,
     ``max_attempts`` (failures of one object before the layout restarts), ``max_restarts``,
     ``restart`` (``avoid``: a restart does not redraw the dead end of the attempt before it, and
-    moves a first object that led nowhere; ``repeat``);
+    moves a first object that led nowhere; ``repeat``), ``resample`` (``object``: a rejected object's
+    replacement draws its attributes; ``category``: it keeps arg-max attributes, as the reference does);
     ``batch_size``: layouts decoded side by side; ``name``: the source name in layout ids
     (default ``layoutenhancer-<variant>`` from the checkpoint's training metadata).
 
@@ -68,7 +72,8 @@ class LayoutEnhancerSampler:
     def __init__(self, checkpoint: str = "demo-full", top_p: float = 0.9, intersection_check: bool = True,
                  max_attempts: int = 20, attributes: str = "argmax", max_restarts: int = 20, batch_size: int = 256,
                  threads: int | None = None, name: str | None = None, min_values: str | None = None,
-                 max_values: str | None = None, room_mode: str | None = None, restart: str = "avoid"):  # fmt: skip
+                 max_values: str | None = None, room_mode: str | None = None, restart: str = "avoid",
+                 resample: str = "object"):  # fmt: skip
         if not 0 < float(top_p) <= 1:
             raise EvalkitError(f"layoutenhancer: top_p must be in (0, 1], got {top_p}")
         if attributes not in ("argmax", "nucleus"):
@@ -78,6 +83,8 @@ class LayoutEnhancerSampler:
                 raise EvalkitError(f"layoutenhancer: {key} must be a positive integer, got {val!r}")
         if restart not in ("avoid", "repeat"):
             raise EvalkitError(f"layoutenhancer: restart must be avoid or repeat, got {restart!r}")
+        if resample not in ("object", "category"):
+            raise EvalkitError(f"layoutenhancer: resample must be object or category, got {resample!r}")
         if not isinstance(max_restarts, int) or max_restarts < 0:
             raise EvalkitError(f"layoutenhancer: max_restarts must be a non-negative integer, got {max_restarts!r}")
         if threads:
@@ -86,7 +93,8 @@ class LayoutEnhancerSampler:
         self.ckpt = ck.load(checkpoint, min_values=min_values, max_values=max_values, room_mode=room_mode)
         self.options = dc.DecodeOptions(top_p=float(top_p), attributes=attributes,
                                         intersection_check=bool(intersection_check), max_attempts=max_attempts,
-                                        max_restarts=max_restarts, slots=batch_size, restart=restart)  # fmt: skip
+                                        max_restarts=max_restarts, slots=batch_size, restart=restart,
+                                        resample=resample)  # fmt: skip
         # what a reference checkpoint does not record, so its layouts say how they were made
         imported = self.ckpt.training
         self.provenance = {k: imported[k] for k in ("min_values", "max_values") if k in imported}
@@ -161,8 +169,13 @@ class LayoutEnhancerSampler:
     def _meta(self, fp_id: str, v: int, seed: int, res: dc.JobResult) -> dict:
         return {"source": self.name, "floor_plan_id": fp_id, "variation": v, "seed": seed,
                 "attempts": res.attempts, "rejected": res.rejected, "gave_up": res.gave_up,
-                "intersection_check": self.options.intersection_check, "checkpoint": self.checkpoint_path,
-                **self.provenance}  # fmt: skip
+                "intersection_check": self.options.intersection_check, **self._rule(),
+                "checkpoint": self.checkpoint_path, **self.provenance}  # fmt: skip
+
+    def _rule(self) -> dict:
+        """How a rejected object was replaced, where the check rejected any (a file made by the
+        other rule is made again)."""
+        return {"resample": self.options.resample} if self.options.intersection_check else {}
 
     def sample_unconditional(self, n: int, *, seed: int, room_type: str = "bedroom") -> list[Layout]:
         """``n`` layouts with the room, doors, windows and furniture all generated."""
@@ -219,6 +232,7 @@ def sample_to_folder(sampler: LayoutEnhancerSampler, conditions: Sequence[Condit
     todo, skipped = [], 0
     want = {"source": sampler.name, "seed": seed, "intersection_check": sampler.options.intersection_check,
             "checkpoint": sampler.checkpoint_path, **sampler.provenance}  # fmt: skip
+    want.update(sampler._rule())
     for cond in conditions:
         path = within(out, f"{names[cond.id]}.jsonl")
         if path.exists():

@@ -129,6 +129,7 @@ def naive(model, bounds, job, opt):
     boxes, cats = [], []
     dead: dict[tuple[int, ...], set[int]] = {}  # tokens before a place -> categories a restart found a dead end at
     sampled = False  # an attempt backed up to the first object: the later ones draw its attributes
+    replacing = False  # the object replaces a rejected one: with resample = "object" it draws its attributes
 
     def cats_allowed(place):
         ok = cat_fixed.clone()
@@ -160,7 +161,8 @@ def naive(model, bounds, job, opt):
             continue
         row_cat = seq[6 * (q // 6)]
         furniture = 3 <= row_cat < 31
-        tok = int(lg[:256].argmax()) if furniture and not (sampled and 6 * (q // 6) == P) else draw(lg, values)
+        drawn = (sampled and 6 * (q // 6) == P) or (replacing and opt.resample == "object")
+        tok = int(lg[:256].argmax()) if furniture and not drawn else draw(lg, values)
         seq.append(tok)
         if not (furniture and q % 6 == 5):
             continue
@@ -179,6 +181,7 @@ def naive(model, bounds, job, opt):
             boxes.append(box[0])
             cats.append(row_cat)
             fails = 0
+            replacing = False
             continue
         rejected += 1
         fails += 1
@@ -192,6 +195,7 @@ def naive(model, bounds, job, opt):
                 sampled = True
             restarts += 1
             fails = 0
+            replacing = False
             key = int(dc.attempt_keys(np.array([job.key], dtype=np.uint64), np.array([restarts]))[0])
             draws = 0
             boxes, cats = [], []
@@ -200,6 +204,7 @@ def naive(model, bounds, job, opt):
             tok = draw(prefix_logits, cats_allowed(P))
         else:
             seq = seq[:start]
+            replacing = True
             tok = draw(cat_logits, cats_allowed(start))
         seq.append(tok)
         if tok == tk.STOP:
@@ -207,32 +212,42 @@ def naive(model, bounds, job, opt):
 
 
 @pytest.mark.parametrize(
-    "floor_plan,slots,attempts,restarts,restart",
+    "floor_plan,slots,attempts,restarts,restart,resample",
     [
-        (False, 3, 5, 1, "avoid"),
-        (True, 2, 5, 1, "avoid"),
-        (False, 40, 5, 1, "avoid"),
-        (False, 40, 2, 4, "avoid"),
-        (True, 20, 1, 6, "avoid"),
-        (False, 3, 5, 1, "repeat"),
-        (False, 40, 2, 4, "repeat"),
+        (False, 3, 5, 1, "avoid", "category"),
+        (True, 2, 5, 1, "avoid", "category"),
+        (False, 40, 5, 1, "avoid", "category"),
+        (False, 40, 2, 4, "avoid", "category"),
+        (True, 20, 1, 6, "avoid", "category"),
+        (False, 3, 5, 1, "repeat", "category"),
+        (False, 40, 2, 4, "repeat", "category"),
+        (False, 3, 5, 1, "avoid", "object"),
+        (True, 2, 5, 1, "avoid", "object"),
+        (False, 40, 2, 4, "avoid", "object"),
+        (True, 20, 1, 6, "avoid", "object"),
+        (False, 40, 2, 4, "repeat", "object"),
     ],
 )
-def test_the_batched_engine_decodes_exactly_what_a_naive_decoder_does(floor_plan, slots, attempts, restarts, restart):
+def test_the_batched_engine_decodes_exactly_what_a_naive_decoder_does(floor_plan, slots, attempts, restarts, restart,
+                                                                       resample):  # fmt: skip
     """With fewer slots than layouts, slots are reused; with more, spare slots decode speculative
     retries (and, when restarts do not depend on the attempts before them, the next attempts of
     layouts that restarted); with few attempts, layouts restart and give up — whatever happens,
     every layout is what the one-token-at-a-time rules give."""
     model = _model(floor_plan)
     bounds = tk.Bounds((-3.0, -3.0, 0.1, 0.05), (3.0, 3.0, 6.0, 6.0))
-    opt = dc.DecodeOptions(max_attempts=attempts, max_restarts=restarts, slots=slots, restart=restart)
+    opt = dc.DecodeOptions(max_attempts=attempts, max_restarts=restarts, slots=slots, restart=restart,
+                           resample=resample)  # fmt: skip
     jobs = _jobs(bounds, model, n=4)
     stats = dc.DecodeStats()
     results = dc.decode(model, bounds, jobs, opt, stats)
-    assert stats.rejected > 0 and stats.checks > 0 and stats.known_repeats > 0  # roll-backs happened
+    assert stats.rejected > 0 and stats.checks > 0  # roll-backs happened
+    # with arg-max replacements a category that failed at a place is drawn there again, and known
+    assert stats.known_repeats > 0 if resample == "category" else stats.replacements > 0
     # spare slots fork the retries of arg-max attempts (a first object that is drawn never forks)
     assert stats.forks > 0 or stats.first_drawn > 0 if slots > len(jobs) else True
-    assert stats.first_drawn > 0 if restart == "avoid" else stats.first_drawn == 0
+    assert stats.first_drawn > 0 if restart == "avoid" and resample == "category" else True
+    assert stats.first_drawn == 0 if restart == "repeat" else True
     if slots > len(jobs) and restarts > 1 and restart == "repeat":  # attempts decoded side by side, some dropped
         assert stats.ahead > 0 and stats.cancelled > 0
     for job, res in zip(jobs, results, strict=True):
@@ -255,20 +270,22 @@ def test_layouts_do_not_depend_on_their_batch():
     assert math.isfinite(sum(r.seconds for r in together))
 
 
-def test_variations_of_one_condition_share_what_failed_where_without_changing_a_layout():
+@pytest.mark.parametrize("resample", ["object", "category"])
+def test_variations_of_one_condition_share_what_failed_where_without_changing_a_layout(resample):
     """Failures are remembered per place (the tokens before it) within a group of jobs that differ
-    only in their random stream: fewer objects are decoded, every layout stays what it was."""
+    only in their random stream: fewer objects are decoded, every layout stays what it was (with
+    drawn replacements too: only a place's first, arg-max candidate is ever a known failure)."""
     model = _model()
     bounds = tk.Bounds((-3.0, -3.0, 0.1, 0.05), (3.0, 3.0, 6.0, 6.0))
     base = _jobs(bounds, model, n=2)
     jobs = [dc.Job(j.prefix, 7000 + 10 * i + v, j.vertices, j.centre, j.mask)
             for i, j in enumerate(base) for v in range(4)]  # fmt: skip
-    opt = dc.DecodeOptions(max_attempts=3, max_restarts=3, slots=4)
+    opt = dc.DecodeOptions(max_attempts=3, max_restarts=3, slots=4, resample=resample)
     together = dc.DecodeStats()
     res = dc.decode(model, bounds, jobs, opt, together)
     alone = dc.DecodeStats()
     for job, r in zip(jobs, res, strict=True):
-        one = dc.decode(model, bounds, [job], dc.DecodeOptions(max_attempts=3, max_restarts=3, slots=1), alone)[0]
+        one = dc.decode(model, bounds, [job], dataclasses.replace(opt, slots=1), alone)[0]
         seq, rejected, restarts = naive(model, bounds, job, opt)
         assert r.tokens.tolist() == one.tokens.tolist() == seq
         assert (r.rejected, r.attempts) == (one.rejected, one.attempts) == (rejected, restarts + 1)

@@ -43,7 +43,8 @@ def _checkpoint(path, floor_plan: bool):
 
 def _digest(folder) -> str:
     """sha256 over the folder's layout files, each line re-serialised without its timing and
-    checkpoint path (the only fields that differ from run to run)."""
+    checkpoint path (the only fields that differ from run to run) and without the replacement rule
+    (``meta.resample``, recorded since these files were pinned; the test names the rule)."""
     h = hashlib.sha256()
     for f in sorted(folder.glob("*.jsonl")):
         h.update(f.name.encode())
@@ -51,6 +52,7 @@ def _digest(folder) -> str:
             rec = json.loads(line)
             rec["meta"].pop("time_s", None)  # no longer written: timings go to the log
             rec["meta"].pop("checkpoint")
+            assert rec["meta"].pop("resample", "category") == "category"
             h.update(json.dumps(rec, sort_keys=True).encode())
     return h.hexdigest()
 
@@ -86,9 +88,10 @@ def ckpts(tmp_path_factory):
 @pytest.mark.parametrize("kind,check,attributes,slots", list(PINNED))
 def test_the_same_seed_gives_the_pinned_layout_files(ckpts, tmp_path, kind, check, attributes, slots):
     conditions = [lay.condition() for lay in synthetic.generate("bedroom", 5, split="val", seed=3)]
-    # restart="repeat": the rule these files were made with (a restart that avoids the dead end before
-    # it changes the layouts that restarted, by design; tests/generator/test_decode.py checks it)
+    # restart="repeat", resample="category": the rules these files were made with (a restart that avoids
+    # the dead end before it, and a replacement that draws its attributes, change the layouts they
+    # touch, by design; tests/generator/test_decode.py checks them against the naive decoder)
     s = LayoutEnhancerSampler(str(ckpts[kind]), intersection_check=check, attributes=attributes, max_attempts=4,
-                              max_restarts=2, batch_size=slots, restart="repeat")  # fmt: skip
+                              max_restarts=2, batch_size=slots, restart="repeat", resample="category")  # fmt: skip
     sample_to_folder(s, conditions, 8, seed=21, out=tmp_path)
     assert _digest(tmp_path) == PINNED[(kind, check, attributes, slots)]

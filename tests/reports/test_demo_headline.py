@@ -36,11 +36,13 @@ batch = 8
 [sources.layoutenhancer-full]
 sampler = "layoutenhancer"
 checkpoint = "demo-full"
-max_restarts = 0  # no restarts, so that some layouts give up (with them, the demo models rarely do)
+max_restarts = 0  # no restarts, so that some layouts give up (with them, the demo models rarely do),
+resample = "category"  # and the reference's replacements, which fail far more often
 [sources.layoutenhancer-baseline]
 sampler = "layoutenhancer"
 checkpoint = "demo-baseline"
 max_restarts = 0
+resample = "category"
 [sources.retrieval]
 sampler = "retrieval"
 [sources.random]
