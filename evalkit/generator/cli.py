@@ -35,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--no-intersection-check", dest="intersection_check", action="store_false")
     s.add_argument("--top-p", type=float, default=0.9)
     s.add_argument("--max-attempts", type=positive_int, default=20)
+    s.add_argument("--resample", choices=("object", "category"), default="object",
+                   help="what replaces an object the check rejects: a new object, its attributes drawn (default), "
+                        "or a new category at arg-max attributes, as the reference implementation samples")  # fmt: skip
     s.add_argument("--batch-size", type=positive_int, default=256, help="layouts decoded side by side")
     s.add_argument("--name", help="source name written into the layouts (default: from the checkpoint)")
     s.add_argument("--min-values", type=Path, metavar="PATH",
@@ -74,7 +77,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
                                     batch_size=args.batch_size, name=args.name,
                                     min_values=None if args.min_values is None else str(args.min_values),
                                     max_values=None if args.max_values is None else str(args.max_values),
-                                    room_mode=args.room_mode)  # fmt: skip
+                                    room_mode=args.room_mode, resample=args.resample)  # fmt: skip
     conditions = None
     if args.conditions is not None:
         layouts = read_layouts(args.conditions)  # validated before anything is written

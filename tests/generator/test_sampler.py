@@ -182,6 +182,10 @@ def test_evalkit_sample_writes_one_file_per_floor_plan_and_resumes(ckpts, tmp_pa
     assert (out / files[0]).stat().st_mtime_ns == mtime  # kept
     assert [lay.objects for lay in read_layouts(out / files[1])] == [lay.objects for lay in _read(first, tmp_path)]
     assert "2 floor plans already had their layouts" in capsys.readouterr().out
+    assert {lay.meta["resample"] for lay in read_layouts(out / files[0])} == {"object"}
+    assert main([*args, "--resample", "category"]) == 0  # replaced by another rule: sampled again
+    assert "already had" not in capsys.readouterr().out
+    assert {lay.meta["resample"] for lay in read_layouts(out / files[0])} == {"category"}
     assert main([*args, "--no-intersection-check"]) == 0  # made otherwise: sampled again
     assert all(lay.meta["intersection_check"] is False for lay in read_layouts(out / files[0]))
     assert (
