@@ -23,8 +23,9 @@ draw order that passes wins, with the stream's counter set as if they had been t
 Likewise a layout that restarted decodes its next attempt in a spare slot while the current one
 runs: the first attempt in order that does not restart is the layout, as if they had run in turn.
 With ``resample = "object"`` (the default) only the first object tried at a place is arg-max; the
-objects that replace it draw their attributes, so they are nobody's function of their category:
-the memo holds for that first candidate only, and failing slots do not fork.
+objects that replace it draw their attributes, so they are not functions of their category: the
+memo holds for that first candidate only, and a fork draws its candidate's attributes from the
+counters the slot would draw them at in turn (one draw for a category, five for its attributes).
 
 Variations of one floor plan share their work. Slots of one group (jobs that differ only in their
 random stream) that hold the very same tokens are fed once per step, the others taking a copy of
