@@ -622,7 +622,10 @@ class _Shared:
         c = slots.seq[a, q]
         cand = (q % tk.ROW == 0) & (slots.length[a] == q + 1) & (slots.job[a] >= 0) & _FURNITURE[c]
         cand &= ~(slots.draw_first[a] & (q == slots.prefix_len[a]))  # a drawn first object is nobody's
-        cand &= ~slots.drawing[a]  # nor is a drawn replacement
+        # nor is a drawn replacement: a category the memo knows to fail is redrawn at the same position
+        # within the step, so such a slot comes here drawing (without this test it would take the
+        # shared arg-max object: 17 of the demo's 480 demo-full layouts changed when it was left out)
+        cand &= ~slots.drawing[a]
         cand &= q + tk.ROW < tk.SEQ_LEN
         hit, found = [], []
         for n in cand.nonzero().squeeze(-1).tolist():
