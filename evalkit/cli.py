@@ -54,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("layouts", type=Path, help="a layouts .jsonl file, or a run folder (writes its scores.csv)")
     sc.add_argument("--out", type=Path, help="CSV, one row per layout (needed for a .jsonl file)")
     sc.add_argument("--batch-size", type=positive_int, default=1024)
-    sc.add_argument("--workers", type=positive_int, default=1, help="local worker processes (run folders)")
+    sc.add_argument("--workers", type=positive_int,
+                    help="processes: for a file, one per core (parts of it, forked); for a run folder, 1")
     sc.add_argument("--scheduler", help="Dask scheduler address (run folders)")
     sc.set_defaults(func=cmd_score)
 
@@ -131,24 +132,23 @@ def cmd_data_threedfront(args: argparse.Namespace) -> int:
 
 def cmd_score(args: argparse.Namespace) -> int:
     from evalkit import scoring
-    from evalkit.layout_bulk import read_columns
 
     if args.layouts.is_dir():
         from evalkit.stages import score_run
 
-        score_run(args.layouts, workers=args.workers, scheduler=args.scheduler)
+        score_run(args.layouts, workers=args.workers or 1, scheduler=args.scheduler)
         return 0
     if args.out is None:
         raise EvalkitError("score LAYOUTS.jsonl needs --out scores.csv")
-    layouts = read_columns(args.layouts)  # validates everything before any output exists
     t0 = time.perf_counter()
-    df = scoring.score_columns(layouts, batch_size=args.batch_size)
+    workers = args.workers or os.cpu_count() or 1  # a file: its parts in forked processes, one per core
+    # every line is read and checked before any output exists
+    df, gave_up = scoring.score_file(args.layouts, batch_size=args.batch_size, workers=workers)
     dt = time.perf_counter() - t0
     scoring.write_scores(df, args.out)
-    gave_up = [bool(meta.get("gave_up", False)) for meta in layouts.metas]
     title = f"{args.layouts}: {len(df)} layouts" + (f", {sum(gave_up)} gave up" if any(gave_up) else "")
     print(scoring.format_summary(scoring.summary(df, gave_up=gave_up if any(gave_up) else None), title))
-    print(f"scored in {dt:.2f} s; wrote {args.out}")
+    print(f"read and scored in {dt:.2f} s; wrote {args.out}")
     return 0
 
 

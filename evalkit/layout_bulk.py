@@ -16,7 +16,8 @@ from __future__ import annotations
 import gc
 import math
 import os
-from collections.abc import Mapping, Sequence
+import sys
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from itertools import chain
 from operator import attrgetter
@@ -281,13 +282,16 @@ def _read_bulk(path: str) -> LayoutColumns:
             gc.enable()
 
 
-def _read_bulk_unsafe(path: str) -> LayoutColumns:
+def _read_bulk_unsafe(path: str, start: int = 0, stop: int | None = None) -> LayoutColumns:
+    """The layouts on the lines of bytes ``start:stop`` of the file (whole lines: ``start`` is 0 or
+    follows a newline), their ids unique among themselves."""
     try:
         with open(path, "rb") as fh:
-            data = fh.read()
+            fh.seek(start)
+            data = fh.read() if stop is None else fh.read(stop - start)
     except OSError:
         raise _Doubt from None
-    if data.startswith(BOM):
+    if start == 0 and data.startswith(BOM):
         data = data[len(BOM) :]
     if b"\x00" in data or BOM in data:
         raise _Doubt
@@ -323,6 +327,105 @@ def _read_bulk_unsafe(path: str) -> LayoutColumns:
     return LayoutColumns(ids, [r.room_type for r in records], metas, _starts(list(map(len, objects))),
                          _categories(flat), _fields(flat, OBJECT_FIELDS), _fields(flat, OPTIONAL_OBJECT_FIELDS)[:, 0],
                          vert_start, _checked_plans(raw, vert_start, n_vert), raw)  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------- in parts
+
+PART_BYTES = 2 * 2**20  # a file is read and scored in runs of whole lines of about this size
+
+
+def map_parts(path: str | os.PathLike, fn: Callable[[LayoutColumns], Any], workers: int) -> tuple[list[Any], list[str]]:
+    """``fn`` of the layouts of a ``.jsonl`` file taken in parts, runs of whole lines of about
+    :data:`PART_BYTES` each (cut where the file's size says, so the parts do not depend on
+    ``workers``), and the ids of every layout: the results in the file's order.
+
+    With ``workers`` > 1 the parts are shared out among as many processes, forked (nothing is
+    imported again), this one among them. A valid file gives ``fn`` of each part whatever the
+    number of workers; a file smaller than a part gives ``[fn(read_columns(path))]``. A bad file
+    raises the per-record reader's error, and no result of ``fn`` comes back."""
+    path = str(path)
+    cuts = _cuts(path)
+    if len(cuts) <= 2:
+        cols = read_columns(path)
+        return [fn(cols)], list(cols.ids)
+    chunks = list(zip(cuts[:-1], cuts[1:], strict=True))
+    n = min(workers, len(chunks)) if _can_fork() else 1
+    if n == 1:
+        done = _parts(path, chunks, fn)
+    else:
+        import multiprocessing
+
+        threads = torch.get_num_threads()
+        try:
+            with multiprocessing.get_context("fork").Pool(n - 1, initializer=_one_thread) as pool:
+                theirs = [pool.apply_async(_parts, (path, chunks[k::n], fn)) for k in range(1, n)]
+                _one_thread()  # this process takes its share beside them, one thread each
+                shares = [_parts(path, chunks[0::n], fn), *(r.get() for r in theirs)]
+        finally:
+            torch.set_num_threads(threads)
+        done = [None] * len(chunks)
+        for k, share in enumerate(shares):
+            done[k::n] = share
+    ids = [i for d in done if d is not None for i in d[0]]
+    if any(d is None for d in done) or len(set(ids)) != len(ids):
+        cols = LayoutColumns.from_layouts(read_layouts_per_record(path))  # its error, or the layouts it reads
+        return [fn(cols)], list(cols.ids)
+    return [d[1] for d in done], ids
+
+
+def _one_thread() -> None:
+    # a forked child must not enter the parent's OpenMP thread pool (its threads were not forked,
+    # and the child would wait on them for ever); one process a core is the parallelism here
+    torch.set_num_threads(1)
+
+
+def _can_fork() -> bool:
+    import multiprocessing
+
+    return sys.platform == "linux" and "fork" in multiprocessing.get_all_start_methods()
+
+
+def _cuts(path: str) -> list[int]:
+    """Byte offsets ``0 = c0 < c1 < ... < ck = size``, each cut just after a newline about
+    :data:`PART_BYTES` on from the one before; ``[0, size]`` for a file of one part."""
+    try:
+        size = os.path.getsize(path)
+    except OSError:
+        return [0, 0]
+    cuts = [0]
+    if size >= 2 * PART_BYTES:
+        with open(path, "rb") as fh:
+            while cuts[-1] + PART_BYTES < size:
+                fh.seek(cuts[-1] + PART_BYTES - 1)
+                fh.readline()  # on to the start of the next line
+                if fh.tell() >= size:
+                    break
+                cuts.append(fh.tell())
+    return [*cuts, size]
+
+
+def _parts(path: str, chunks: Sequence[tuple[int, int]], fn: Callable[[LayoutColumns], Any]) -> list:
+    """:func:`_part` of each chunk, stopping at the first the bulk reader is unsure of."""
+    out: list = []
+    for a, b in chunks:
+        out.append(_part(path, a, b, fn))
+        if out[-1] is None:
+            return out + [None] * (len(chunks) - len(out))
+    return out
+
+
+def _part(path: str, start: int, stop: int, fn: Callable[[LayoutColumns], Any]) -> tuple[list[str], Any] | None:
+    """``(ids, fn(columns))`` of one run of lines; None where the bulk reader is unsure of it."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        cols = _read_bulk_unsafe(path, start, stop)
+    except _Doubt:
+        return None
+    finally:
+        if enabled:
+            gc.enable()
+    return list(cols.ids), fn(cols)
 
 
 def _meta(raw: Any) -> dict:

@@ -4,6 +4,7 @@ the inside-the-room measure, computed in batches; plus the summary printed after
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from collections.abc import Iterable, Sequence
 
@@ -39,6 +40,25 @@ def score_columns(columns, cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT, *, b
     the file's order."""
     order = _by_object_count(columns.object_counts())
     return _in_order(score_batches(columns.take(order).batches(batch_size, device=device), cfg), order)
+
+
+def score_file(path, cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT, *, batch_size: int = 1024,
+               workers: int = 1) -> tuple[pd.DataFrame, list[bool]]:  # fmt: skip
+    """:func:`score_columns` of a ``.jsonl`` file, and each layout's ``gave_up`` flag, in the file's
+    order. With ``workers`` > 1 a large file is cut into runs of whole lines, each read, checked and
+    scored in a process of its own (:func:`evalkit.layout_bulk.map_parts`); every value is the one
+    :func:`score_columns` gives for that layout in its part (its batch holds layouts of its part). A
+    bad file raises its error before anything is returned."""
+    from evalkit.layout_bulk import map_parts
+
+    parts, _ = map_parts(path, functools.partial(_score_part, cfg=cfg, batch_size=batch_size), workers)
+    df = parts[0][0] if len(parts) == 1 else pd.concat([p[0] for p in parts], ignore_index=True)
+    return df, [g for p in parts for g in p[1]]
+
+
+def _score_part(columns, *, cfg: ergonomics.ErgoConfig, batch_size: int) -> tuple[pd.DataFrame, list[bool]]:
+    gave_up = [bool(meta.get("gave_up", False)) for meta in columns.metas]
+    return score_columns(columns, cfg, batch_size=batch_size), gave_up
 
 
 def _by_object_count(counts) -> np.ndarray:

@@ -115,3 +115,30 @@ def test_the_parser_of_every_command_imports_none_of_the_heavy_libraries():
             "print(' '.join(m for m in ('torch', 'pandas', 'scipy', 'matplotlib') if m in sys.modules))")  # fmt: skip
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_a_file_in_parts_scores_on_every_core_alike_and_refuses_a_bad_part_whole(tmp_path, capsys, monkeypatch):
+    from evalkit import layout_bulk
+    from evalkit.datasets import synthetic
+
+    monkeypatch.setattr(layout_bulk, "PART_BYTES", 16 * 2**10)  # a few layouts a part: forked workers inherit it
+    src = write_layouts(tmp_path / "rooms.jsonl", synthetic.generate("bedroom", 120, split="val", seed=5))
+    assert len(layout_bulk._cuts(str(src))) > 4
+    outs = {}
+    for workers in ("1", "2"):
+        outs[workers] = tmp_path / f"scores-{workers}.csv"
+        assert main(["score", str(src), "--out", str(outs[workers]), "--workers", workers]) == 0
+    assert outs["1"].read_bytes() == outs["2"].read_bytes()
+    assert len(pd.read_csv(outs["2"])) == 120
+    lines = src.read_text().splitlines()
+    rec = json.loads(lines[100])
+    rec["objects"][0]["theta"] = "north"
+    lines[100] = json.dumps(rec)
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("\n".join(lines) + "\n")
+    capsys.readouterr()
+    out = tmp_path / "never.csv"
+    assert main(["score", str(bad), "--out", str(out), "--workers", "2"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and f"{bad}:101" in err[0] and "objects[0].theta" in err[0], err
+    assert not out.exists()

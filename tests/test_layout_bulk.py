@@ -317,3 +317,61 @@ def test_scores_csv_bytes_equal_pandas_on_thousands_of_rows(tmp_path):
                 df.assign(id=[None, *ids[1:]]), df.iloc[:0], df[["id"]]):  # fmt: skip
         scoring.write_scores(odd, tmp_path / "odd.csv")
         assert (tmp_path / "odd.csv").read_bytes() == _pandas_bytes(odd, tmp_path)
+
+
+# ---------------------------------------------------------------------------------------------- in parts
+
+
+@pytest.fixture
+def small_parts(monkeypatch):
+    """Parts of 16 KiB (about eight layouts): a small file is cut in many; forked workers inherit it."""
+    monkeypatch.setattr(layout_bulk, "PART_BYTES", 16 * 2**10)
+
+
+def test_a_file_in_parts_scores_alike_for_any_number_of_workers(synthetic_file, small_parts):
+    cuts = layout_bulk._cuts(str(synthetic_file))
+    data = synthetic_file.read_bytes()
+    assert len(cuts) > 8 and cuts[-1] == len(data)
+    assert all(data[c - 1 : c] == b"\n" for c in cuts[1:])  # every part is whole lines
+    one, gave_one = scoring.score_file(synthetic_file, batch_size=64, workers=1)
+    for workers in (2, 3):
+        many, gave_many = scoring.score_file(synthetic_file, batch_size=64, workers=workers)
+        pd.testing.assert_frame_equal(many, one, check_exact=True)  # the parts do not follow the workers
+        assert gave_many == gave_one
+    # each part is batched on its own: the values are score_columns' of the whole file to rounding
+    whole = scoring.score_columns(read_columns(synthetic_file), batch_size=64)
+    assert one["id"].tolist() == whole["id"].tolist()
+    pd.testing.assert_frame_equal(one, whole, rtol=1e-5)
+    results, ids = layout_bulk.map_parts(synthetic_file, len, 2)
+    assert sum(results) == 200 and ids == whole["id"].tolist() and len(results) == len(cuts) - 1
+
+
+def test_a_file_smaller_than_a_part_is_scored_whole(synthetic_file):
+    table, gave = scoring.score_file(synthetic_file, batch_size=64, workers=2)
+    pd.testing.assert_frame_equal(table, scoring.score_columns(read_columns(synthetic_file), batch_size=64),
+                                  check_exact=True)  # fmt: skip
+    assert gave == [False] * 200
+
+
+@pytest.mark.parametrize("fault", ["bad field", "duplicate id", "broken line"])
+def test_a_fault_in_a_later_part_is_the_per_record_error(tmp_path, synthetic_file, small_parts, fault):
+    lines = synthetic_file.read_text().splitlines()
+    k = 150  # in a part the second worker reads
+    rec = json.loads(lines[k])
+    if fault == "bad field":
+        rec["objects"][1]["w"] = -1.0
+        lines[k] = json.dumps(rec)
+    elif fault == "duplicate id":
+        rec["id"] = json.loads(lines[3])["id"]
+        lines[k] = json.dumps(rec)
+    else:
+        lines[k] = lines[k][: len(lines[k]) // 2]
+    path = tmp_path / "bad.jsonl"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputError) as per_record:
+        read_layouts_per_record(path)
+    assert f"{k + 1}" in str(per_record.value)  # its line (a duplicate: "layouts 4 and 151")
+    for workers in (1, 2):
+        with pytest.raises(InputError) as got:
+            scoring.score_file(path, batch_size=64, workers=workers)
+        assert str(got.value) == str(per_record.value)
