@@ -3,8 +3,9 @@
 Every layout of a batch is rasterised at once on a grid of ``cell`` metres over its floor plan's
 bounds (padded to the batch's largest grid), as torch tensors (the GPU where present):
 
-- **navigability**: the free floor is the floor minus every furniture footprint dilated by a
-  person's radius (a rounded rectangle: cells within ``radius`` of the footprint). A door's
+- **navigability**: the free floor is where a person, a disc of ``radius``, can stand: the floor
+  at least ``radius`` from every wall, minus every furniture footprint dilated by the radius (a
+  rounded rectangle: cells within ``radius`` of the footprint). A door's
   threshold is the free floor in its footprint and up to ``radius + 2·cell`` into the room; the
   value is the share of free floor in the 4-connected components that touch a threshold (1 for an
   empty room, 0 when furniture walls in every door; NaN without a door or free floor).
@@ -115,8 +116,12 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     covered = ((ex <= 0) & (ey <= 0) & obst).any(-1) & floor  # (B, P) footprints
     ex, ey = ex.clamp_min_(0), ey.clamp_min_(0)
     blocked = ((ex.mul_(ex).add_(ey.mul_(ey)) <= cfg.person_radius**2) & obst).any(-1)
-    free = floor & ~blocked
-    del lx, ly, ex, ey
+    # a person's centre keeps its radius from the walls as from the furniture: a gap narrower than a
+    # person between a wardrobe and the wall is no passage (the doorway's seeds lie past that band)
+    a = batch.vertices[:, None]  # (B, 1, V, 2); padding repeats a vertex, a zero-length wall
+    wall = geometry.segment_point_distance(pts[:, :, None], a, torch.roll(a, -1, dims=2)).amin(-1)  # (B, P)
+    free = floor & (wall > cfg.person_radius) & ~blocked
+    del lx, ly, ex, ey, wall
 
     # doors and windows, on the room side of their walls
     door_all = (cat == CATEGORY_ID["door"]) & batch.mask

@@ -76,6 +76,17 @@ def test_a_room_cut_in_two_counts_the_unreachable_part():
     assert v["access_reachable"][1] == 0.0  # their fronts face the half nobody reaches
 
 
+@pytest.mark.parametrize(("gap", "expected"), [(0.3, 0.5), (0.6, 1.0)])
+def test_a_gap_to_the_wall_is_a_passage_only_when_a_person_fits(gap, expected):
+    # wardrobes across the room at y = 0 from the wall x = -2 to x = 2 - gap: behind them lies half
+    # the free floor; a person (radius 0.2) passes beside them only where the gap to the wall x = 2
+    # is wider than 2 · 0.2, since its centre keeps the radius from the wall as from the furniture
+    w = 4.0 - gap
+    row = Object("wardrobe_cabinet", -2.0 + w / 2, 0.0, w, 0.6, FACE_UP)
+    v = evaluate(room(row))
+    assert v["navigability"][0] == pytest.approx(expected, abs=0.03)
+
+
 def test_out_of_bounds_is_the_share_of_footprint_outside():
     half_out = Object("wardrobe_cabinet", 2.0, 0.0, 1.0, 0.6, -math.pi / 2)  # centred on the wall x = 2
     inside = Object("bed", -0.5, 0.5, 1.0, 1.0, FACE_UP)
