@@ -13,9 +13,11 @@ numbers and PASS or FAIL:
 
 With ``--real N`` it also draws 2N rooms of the run's training split, splits them into two
 disjoint halves and prints FID, FID∞ and KID of one half against the other at several n up to N:
-how far from 0 each estimate sits, at what n (features are cached in the run folder).
+how far from 0 each estimate sits, at what n (features are cached in the run folder); with
+``--coverage DRAWS`` also how often FID excess's 80 % interval holds 0 over that many pairs of
+disjoint samples of real rooms at small n (about 80 % when it is calibrated).
 
-    nice -n 10 python benchmarks/metrics_sanity.py RUN [--real 120] [--no-compute]
+    nice -n 10 python benchmarks/metrics_sanity.py RUN [--real 120 [--coverage 200]] [--no-compute]
 
 It computes RUN's metrics first where they are missing or stale (``evalkit metrics RUN``).
 """
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -86,7 +89,7 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
     return out
 
 
-def real_against_real(run_dir: Path, n: int, seed: int) -> None:
+def real_against_real(run_dir: Path, n: int, seed: int, draws: int = 0) -> None:
     """FID, FID excess, FID∞ and KID between two disjoint samples of training-split rooms at several n."""
     from evalkit.metrics import distribution, stage
     from evalkit.metrics.inception import FeatureCache, Inception
@@ -116,6 +119,29 @@ def real_against_real(run_dir: Path, n: int, seed: int) -> None:
         kid, sd, _ = distribution.kid(a[:m], b[:m], subsets=100, subset_size=1000, rng=rng)
         print(f"{m:>5}{fid:>10.2f}{f'{ex:.2f} [{elo:.2f}, {ehi:.2f}]':>28}{f'{inf:.2f} [{lo:.2f}, {hi:.2f}]':>32}"
               f"{f'{kid:.5f} ± {sd:.5f}':>26}")
+    if draws:
+        coverage(feats[: 2 * half], draws, sorted({min(16, half), min(24, half), min(48, half)}), rng)
+
+
+def coverage(pool: np.ndarray, draws: int, sizes: Sequence[int], rng: np.random.Generator) -> None:
+    """How often the 80 % interval of FID excess holds 0 when both sides are real rooms: ``draws``
+    pairs of disjoint samples of each size from ``pool`` (features of training-split rooms). A
+    calibrated interval holds it in about 80 % of the draws, and misses below and above alike."""
+    from evalkit.metrics import distribution
+
+    print(f"\nFID excess of two disjoint samples of real rooms, {draws} draws from {len(pool)} rooms a size:")
+    print(f"{'n':>5}{'holds 0':>12}{'below':>9}{'above':>9}   (a calibrated 80 % interval: 80 %, 10 %, 10 %)")
+    for m in sizes:
+        if 2 * m > len(pool):
+            continue
+        below = above = 0
+        for _ in range(draws):
+            pick = rng.permutation(len(pool))[: 2 * m]
+            _, lo, hi = distribution.fid_excess(pool[pick[:m]], pool[pick[m:]], permutations=200, rng=rng)
+            below += hi < 0
+            above += lo > 0
+        held = draws - below - above
+        print(f"{m:>5}{held / draws:>12.1%}{below / draws:>9.1%}{above / draws:>9.1%}")
 
 
 def main() -> int:
@@ -126,6 +152,8 @@ def main() -> int:
     ap.add_argument("--unchecked", default="layoutenhancer-full-nocheck")
     ap.add_argument("--real", type=int, default=0, help="also compare two samples of N training rooms each")
     ap.add_argument("--no-compute", action="store_true", help="read RUN/metrics.csv as it is")
+    ap.add_argument("--coverage", type=int, default=0, metavar="DRAWS",
+                    help="with --real: how often FID excess's interval holds 0 over DRAWS pairs of real samples")
     args = ap.parse_args()
 
     from evalkit.metrics import stage
@@ -140,7 +168,7 @@ def main() -> int:
     print(f"\n{sum(ok is True for _, ok, _ in results)} PASS, {sum(ok is False for _, ok, _ in results)} FAIL, "
           f"{sum(ok is None for _, ok, _ in results)} SKIP")  # fmt: skip
     if args.real:
-        real_against_real(args.run, args.real, stage.options_for(stage.RunFolder(args.run)).seed)
+        real_against_real(args.run, args.real, stage.options_for(stage.RunFolder(args.run)).seed, args.coverage)
     return 0
 
 

@@ -136,10 +136,10 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
             "images from real rooms' (the ground truth and, where the data set has one, its training split) over 5 "
             "folds split by floor plan (50 % = indistinguishable); category "
             "KL is KL(ground truth || source) of furniture-category frequencies; navigability is the share of free "
-            "floor (furniture dilated by a person's radius) reachable from the doors, openings blocked the share of "
-            "door swings and window fronts under furniture, out of bounds the share of footprint outside the floor "
-            f"plan. The ground-truth rows of FID, FID excess and KID compare it with {gt_is}, that of category KL two "
-            "halves of its floor plans: what two samples of one distribution reach at that n.")
+            "floor (a person's radius clear of walls and furniture) reachable from the doors, openings blocked the "
+            "share of door swings and window fronts under furniture, out of bounds the share of footprint outside the "
+            f"floor plan. The ground-truth rows of FID, FID excess and KID compare it with {gt_is}, that of category "
+            "KL two halves of its floor plans: what two samples of one distribution reach at that n.")
     n_fid = int(metrics.loc[metrics["metric"] == "fid", "n"].max()) if "fid" in present else 0
     n_geo = int(n.get("navigability", 0))
     if n_fid and n_geo and n_fid < n_geo:

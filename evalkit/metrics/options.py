@@ -24,7 +24,7 @@ KEYS: dict[str, Key] = {
     "sca_folds": Key(int, 5, minimum=2, help="scene-classification folds, split by floor plan"),
     "sca_image_size": Key(int, 64, minimum=16, help="side of the images the scene classifier sees"),
     "sca_epochs": Key(int, 8, minimum=1, help="training epochs of the scene classifier per fold"),
-    "person_radius": Key(float, 0.2, minimum=0.0, help="metres by which furniture is dilated for navigability"),
+    "person_radius": Key(float, 0.2, minimum=0.0, help="metres a person keeps from walls and furniture (navigability)"),
     "cell": Key(float, 0.1, minimum=0.005, help="raster cell of the plausibility metrics, metres"),
     "window_depth": Key(float, 0.5, minimum=0.0, help="metres of floor in front of a window that should stay clear"),
 }
