@@ -331,17 +331,17 @@ def _read_bulk_unsafe(path: str, start: int = 0, stop: int | None = None) -> Lay
 
 # ---------------------------------------------------------------------------------------------- in parts
 
-PART_BYTES = 2 * 2**20  # a file is read and scored in runs of whole lines of about this size
+PART_BYTES = 4 * 2**20  # a file is read and scored in runs of whole lines of about this size
 
 
 def map_parts(path: str | os.PathLike, fn: Callable[[LayoutColumns], Any], workers: int) -> tuple[list[Any], list[str]]:
     """``fn`` of the layouts of a ``.jsonl`` file taken in parts, runs of whole lines of about
     :data:`PART_BYTES` each (cut where the file's size says, so the parts do not depend on
-    ``workers``), and the ids of every layout: the results in the file's order.
+    ``workers``; :func:`_cuts`), and the ids of every layout: the results in the file's order.
 
     With ``workers`` > 1 the parts are shared out among as many processes, forked (nothing is
     imported again), this one among them. A valid file gives ``fn`` of each part whatever the
-    number of workers; a file smaller than a part gives ``[fn(read_columns(path))]``. A bad file
+    number of workers; a file under 1.5 parts gives ``[fn(read_columns(path))]``. A bad file
     raises the per-record reader's error, and no result of ``fn`` comes back."""
     path = str(path)
     cuts = _cuts(path)
@@ -386,21 +386,24 @@ def _can_fork() -> bool:
 
 
 def _cuts(path: str) -> list[int]:
-    """Byte offsets ``0 = c0 < c1 < ... < ck = size``, each cut just after a newline about
-    :data:`PART_BYTES` on from the one before; ``[0, size]`` for a file of one part."""
+    """Byte offsets ``0 = c0 < c1 < ... < ck = size`` cutting the file into ``k`` runs of whole
+    lines of about equal size, ``k`` the file's size in :data:`PART_BYTES` (rounded); each cut
+    just after the newline at or after ``size · i / k``. ``[0, size]`` for a file of one part."""
     try:
         size = os.path.getsize(path)
     except OSError:
         return [0, 0]
+    k = round(size / PART_BYTES)
     cuts = [0]
-    if size >= 2 * PART_BYTES:
+    if k >= 2:
         with open(path, "rb") as fh:
-            while cuts[-1] + PART_BYTES < size:
-                fh.seek(cuts[-1] + PART_BYTES - 1)
+            for i in range(1, k):
+                fh.seek(max(size * i // k - 1, cuts[-1]))
                 fh.readline()  # on to the start of the next line
                 if fh.tell() >= size:
                     break
-                cuts.append(fh.tell())
+                if fh.tell() > cuts[-1]:
+                    cuts.append(fh.tell())
     return [*cuts, size]
 
 
