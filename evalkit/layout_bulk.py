@@ -354,13 +354,23 @@ def map_parts(path: str | os.PathLike, fn: Callable[[LayoutColumns], Any], worke
         done = _parts(path, chunks, fn)
     else:
         import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures.process import BrokenProcessPool
 
         threads = torch.get_num_threads()
+        ctx = multiprocessing.get_context("fork")
         try:
-            with multiprocessing.get_context("fork").Pool(n - 1, initializer=_one_thread) as pool:
-                theirs = [pool.apply_async(_parts, (path, chunks[k::n], fn)) for k in range(1, n)]
+            with ProcessPoolExecutor(n - 1, mp_context=ctx, initializer=_one_thread) as pool:
+                theirs = [pool.submit(_parts, path, chunks[k::n], fn) for k in range(1, n)]
                 _one_thread()  # this process takes its share beside them, one thread each
-                shares = [_parts(path, chunks[0::n], fn), *(r.get() for r in theirs)]
+                shares = [_parts(path, chunks[0::n], fn)]
+                for k, f in enumerate(theirs, 1):
+                    try:
+                        shares.append(f.result())
+                    except BrokenProcessPool:  # a worker was killed (out of memory?): its share is done here
+                        print(f"evalkit: a worker process died; reading part {k} of {n} of {path} here",
+                              file=sys.stderr)  # fmt: skip
+                        shares.append(_parts(path, chunks[k::n], fn))
         finally:
             torch.set_num_threads(threads)
         done = [None] * len(chunks)

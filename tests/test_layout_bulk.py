@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import random
 from pathlib import Path
 
@@ -375,3 +376,18 @@ def test_a_fault_in_a_later_part_is_the_per_record_error(tmp_path, synthetic_fil
         with pytest.raises(InputError) as got:
             scoring.score_file(path, batch_size=64, workers=workers)
         assert str(got.value) == str(per_record.value)
+
+
+_PARENT = os.getpid()
+
+
+def _count_or_die(cols):
+    if os.getpid() != _PARENT:  # a forked worker: killed mid-task, as by the out-of-memory killer
+        os._exit(9)
+    return len(cols)
+
+
+def test_a_worker_that_dies_leaves_its_share_to_this_process(synthetic_file, small_parts, capsys):
+    results, ids = layout_bulk.map_parts(synthetic_file, _count_or_die, 2)
+    assert sum(results) == 200 and ids == [lay.id for lay in read_layouts(synthetic_file)]
+    assert "a worker process died" in capsys.readouterr().err
