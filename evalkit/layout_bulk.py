@@ -270,13 +270,13 @@ def read_layouts_per_record(path: str | os.PathLike) -> list[Layout]:
     return layouts
 
 
-def _read_bulk(path: str) -> LayoutColumns:
+def _read_bulk(path: str, start: int = 0, stop: int | None = None) -> LayoutColumns:
     # the decoded records are a few hundred thousand small objects that live until this returns:
     # the cyclic collector's passes over them would cost a third of the time and free nothing
     enabled = gc.isenabled()
     gc.disable()
     try:
-        return _read_bulk_unsafe(path)
+        return _read_bulk_unsafe(path, start, stop)
     finally:
         if enabled:
             gc.enable()
@@ -429,15 +429,10 @@ def _parts(path: str, chunks: Sequence[tuple[int, int]], fn: Callable[[LayoutCol
 
 def _part(path: str, start: int, stop: int, fn: Callable[[LayoutColumns], Any]) -> tuple[list[str], Any] | None:
     """``(ids, fn(columns))`` of one run of lines; None where the bulk reader is unsure of it."""
-    enabled = gc.isenabled()
-    gc.disable()
     try:
-        cols = _read_bulk_unsafe(path, start, stop)
+        cols = _read_bulk(path, start, stop)
     except _Doubt:
         return None
-    finally:
-        if enabled:
-            gc.enable()
     return list(cols.ids), fn(cols)
 
 
