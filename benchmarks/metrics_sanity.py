@@ -83,7 +83,7 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
             continue
         lower = LOWER_IS_WORSE.get(metric, False)
         ok = bool(a.value < b.value) if lower else bool(a.value > b.value)
-        apart = (a.ci_high < b.ci_low) if lower else (a.ci_low > b.ci_high)
+        apart = a.ci_high < b.ci_low or b.ci_high < a.ci_low
         numbers = f"{unchecked} {_fmt(a)}; {checked} {_fmt(b)}; intervals {'apart' if apart else 'overlap'}"
         out.append((f"{unchecked} is worse than {checked} on {metric}", ok, numbers))
     return out

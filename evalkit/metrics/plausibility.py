@@ -10,7 +10,10 @@ bounds (padded to the batch's largest grid), as torch tensors (the GPU where pre
   value is the share of free floor in the 4-connected components that touch a threshold (1 for an
   empty room, 0 when furniture walls in every door; NaN without a door or free floor).
   ``access_reachable`` is whether every piece of furniture with an access side (its interaction
-  region in :mod:`evalkit.ergonomics`; a bed's either side) has a reachable free cell in it.
+  region in :mod:`evalkit.ergonomics`; a bed's either side) has a reachable free cell in it. A seat
+  and a work surface are one workstation, as in the ergonomic loss: a seat with a work surface in
+  its front region (a chair tucked under a desk) is reached from behind, and a work surface with a
+  seat in its front region is reached through that seat.
 - **opening clearance** (lower is better): the share of each door's swing area, the union of the
   quarter discs of radius ``w`` a leaf hinged at either jamb sweeps into the room (the hinge side
   is not in the data), and of the floor ``window_depth`` deep in front of each window, that
@@ -175,6 +178,17 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     regions, rmask, kind = _take(regions, oi), _take(rmask, oi), _take(kind, oi)  # (B, Ko, 2, 5), (B, Ko, 2), (B, Ko)
     Ko = oi.shape[1]
     needs = rmask & (kind != ergonomics.REGION_OPENING)[..., None] & ov[..., None]  # (B, Ko, 2)
+    # a seat and a work surface are one workstation, as in the ergonomic loss: a chair tucked under
+    # a desk (the desk in its front region) is pulled out from behind, and a desk with a seat in its
+    # front region is used from that seat
+    ocat = _take(cat, oi)
+    seat = role_table("seating", cat.device)[ocat] & (kind == ergonomics.REGION_DEFAULT) & ov
+    work = role_table("work_surface", cat.device)[ocat] & ov
+    tucked = ergonomics.pairwise_overlap(regions[:, :, None, 0], ob[:, None], seat[:, :, None] & work[:, None, :]) > 0
+    tucked = tucked.any(-1)  # (B, Ko): seats whose front a work surface takes
+    # a tucked seat needs its back (region 1 of a one-sided object) instead of its front
+    needs = torch.stack([needs[..., 0] & ~tucked, needs[..., 1] | needs[..., 0] & tucked], -1)
+    served = ergonomics.pairwise_overlap(regions[:, :, None, 0], ob[:, None], work[:, :, None] & seat[:, None, :]) > 0
     # only the regions some object needs are tested against the grid (most objects have one side
     # or none): gathered to the front, as the objects were
     ri, rv = ergonomics.members_first(needs.reshape(B, Ko * 2))
@@ -187,6 +201,7 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     hit.scatter_(1, torch.where(rv, ri, Ko * 2), hit_r)
     hit = hit[:, : Ko * 2].reshape(B, Ko, 2)
     ok = (hit & needs).any(-1) | ~needs.any(-1)
+    ok = ok | (served & ok[:, None, :]).any(-1)  # a work surface its reachable seat serves
     access = torch.where(has_door, ok.all(-1).to(dt), torch.full((B,), float("nan"), dtype=dt, device=ok.device))
 
     # out of bounds: exact areas

@@ -87,6 +87,25 @@ def test_a_gap_to_the_wall_is_a_passage_only_when_a_person_fits(gap, expected):
     assert v["navigability"][0] == pytest.approx(expected, abs=0.03)
 
 
+@pytest.mark.parametrize("behind", [None, "wardrobe"])
+def test_a_chair_tucked_under_a_desk_is_reached_from_behind(behind):
+    # a desk against the wall y = 2 facing the room, its chair tucked under it (facing the desk):
+    # the chair's front region lies under the desk, so the chair is pulled out from behind and the
+    # desk is used from the chair, as the ergonomic loss treats the pair; a wardrobe right behind
+    # the chair, against nothing, takes that space and the workstation can no longer be reached
+    desk = Object("desk", 0.0, 1.7, 0.6, 0.6, math.pi)  # no wider than the chair with its margin
+    chair = Object("chair", 0.0, 1.35, 0.5, 0.5, 0.0)
+    objs = [desk, chair]
+    if behind:
+        objs.append(Object("wardrobe_cabinet", 0.0, 0.65, 2.0, 0.5, math.pi))  # faces the door's side
+    v = evaluate(room(*objs))
+    assert v["access_reachable"][0] == (1.0 if behind is None else 0.0)
+    # without the desk the chair's own front is its access side again: 0.25 m from the wall, too
+    # narrow for a person, so the rule is not "any chair from behind"
+    alone = evaluate(room(chair))
+    assert alone["access_reachable"][0] == 0.0
+
+
 def test_out_of_bounds_is_the_share_of_footprint_outside():
     half_out = Object("wardrobe_cabinet", 2.0, 0.0, 1.0, 0.6, -math.pi / 2)  # centred on the wall x = 2
     inside = Object("bed", -0.5, 0.5, 1.0, 1.0, FACE_UP)
