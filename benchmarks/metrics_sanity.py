@@ -19,6 +19,11 @@ disjoint samples of real rooms at small n (about 80 % when it is calibrated).
 
     nice -n 10 python benchmarks/metrics_sanity.py RUN [--real 120 [--coverage 200]] [--no-compute]
 
+The demo's 16-24 images a source are too few for FID and KID to rank sources (every KID interval
+there holds 0); ``configs/metrics-sanity.toml`` runs the demo's sources at 200 a source (about six
+minutes): ``evalkit pipeline configs/metrics-sanity.toml``, then this script on
+``runs/metrics-sanity``.
+
 It computes RUN's metrics first where they are missing or stale (``evalkit metrics RUN``).
 """
 
@@ -74,8 +79,10 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
         lower = LOWER_IS_WORSE.get(metric, False)
         s_worst, worst = (min if lower else max)(theirs, key=lambda t: t[1].value)
         ok = bool(mine.value < worst.value) if lower else bool(mine.value > worst.value)
+        apart = mine.ci_high < worst.ci_low or worst.ci_high < mine.ci_low
+        gap = "" if math.isnan(mine.ci_low) else f"; intervals {'apart' if apart else 'overlap'}"
         out.append((f"{random} has the worst {metric} ({'lowest' if lower else 'highest'})", ok,
-                    f"{random} {_fmt(mine)}; worst other: {s_worst} {_fmt(worst)}"))  # fmt: skip
+                    f"{random} {_fmt(mine)}; worst other: {s_worst} {_fmt(worst)}{gap}"))  # fmt: skip
     for metric in ("out_of_bounds", "navigability", "access_reachable"):
         a, b = _get(table, unchecked, metric), _get(table, checked, metric)
         if a is None or b is None:
