@@ -20,9 +20,9 @@ disjoint samples of real rooms at small n (about 80 % when it is calibrated).
     nice -n 10 python benchmarks/metrics_sanity.py RUN [--real 120 [--coverage 200]] [--no-compute]
 
 The demo's 16-24 images a source are too few for FID and KID to rank sources (every KID interval
-there holds 0); ``configs/metrics-sanity.toml`` runs the demo's sources at 200 a source (about six
-minutes): ``evalkit pipeline configs/metrics-sanity.toml``, then this script on
-``runs/metrics-sanity``.
+there holds 0); ``benchmarks/metrics_sanity.toml`` runs the demo's sources at 200 a source (about
+six minutes): ``evalkit pipeline benchmarks/metrics_sanity.toml --out runs/metrics-sanity``, then
+this script on ``runs/metrics-sanity``.
 
 It computes RUN's metrics first where they are missing or stale (``evalkit metrics RUN``).
 """

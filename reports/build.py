@@ -136,7 +136,9 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
             "images from real rooms' (the ground truth and, where the data set has one, its training split) over 5 "
             "folds split by floor plan (50 % = indistinguishable); category "
             "KL is KL(ground truth || source) of furniture-category frequencies; navigability is the share of free "
-            "floor (a person's radius clear of walls and furniture) reachable from the doors, openings blocked the "
+            "floor (a person's radius clear of walls and furniture) reachable from the doors, access that every "
+            "object's access side is (a chair tucked under a desk from behind, the desk through its chair), "
+            "openings blocked the "
             "share of door swings and window fronts under furniture, out of bounds the share of footprint outside the "
             f"floor plan. The ground-truth rows of FID, FID excess and KID compare it with {gt_is}, that of category "
             "KL two halves of its floor plans: what two samples of one distribution reach at that n.")
@@ -146,6 +148,11 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
         text += (f" FID, FID excess and KID use a per-source subset of {n_fid} layouts spread over the floor plans "
                  "(the "
                  f"[metrics] image_layouts option), the plausibility metrics up to {n_geo} per source.")
+    kid = metrics[(metrics["metric"] == "kid") & (metrics["source"] != "ground-truth")]
+    null = int(((kid["ci_low"] <= 0) & (kid["ci_high"] >= 0)).sum())
+    if len(kid) and null:
+        text += (f" At this n the KID interval of {null} of {len(kid)} sources holds 0: too few images to tell "
+                 "those sources from the ground truth, or to rank them, by KID.")
     n_sca = int(n.get("sca", 0))
     if n_sca and n_geo and n_sca < n_geo:
         text += f" SCA uses a per-source subset of {n_sca} layouts (the [metrics] sca_layouts option)."

@@ -1,4 +1,4 @@
-"""Every run configuration that ships in configs/ reads and checks cleanly (but the 3D-FRONT one,
+"""Every run configuration that ships in configs/ and benchmarks/ reads and checks cleanly (but the 3D-FRONT one,
 whose paths name a user's copy of the data set and are checked to exist)."""
 
 from __future__ import annotations
@@ -10,7 +10,8 @@ import pytest
 import evalkit.cli  # noqa: F401  (registers every stage's config section)
 from evalkit.config import load_config
 
-CONFIGS = sorted(p for p in (Path(__file__).parent.parent / "configs").glob("*.toml")
+ROOT = Path(__file__).parent.parent
+CONFIGS = sorted(p for p in [*(ROOT / "configs").glob("*.toml"), *(ROOT / "benchmarks").glob("*.toml")]
                  if not p.name.startswith("train-") and p.name != "paper-3dfront.toml")  # fmt: skip
 
 
@@ -21,4 +22,4 @@ def test_shipped_config_loads(path, tmp_path):
 
 
 def test_the_configs_are_found():
-    assert {"demo.toml", "metrics-sanity.toml"} <= {p.name for p in CONFIGS}
+    assert {"demo.toml", "metrics_sanity.toml"} <= {p.name for p in CONFIGS}

@@ -116,6 +116,11 @@ def test_the_metrics_section_traces_every_number_to_metrics_csv(run):
     wide = pd.read_csv(run.report_dir / "tables" / "metrics_by_source.csv").set_index("source")
     fid = metrics[(metrics["metric"] == "fid") & (metrics["source"] == "random")].iloc[0]
     assert wide.loc["random", "FID"].endswith(f"({fid.n})") and f"{fid.value:.3g}" in wide.loc["random", "FID"]
+    # the text says how many sources KID cannot tell from the ground truth at this n, counted here
+    kid = metrics[(metrics["metric"] == "kid") & (metrics["source"] != "ground-truth")]
+    null = int(((kid["ci_low"] <= 0) & (kid["ci_high"] >= 0)).sum())
+    said = f"KID interval of {null} of {len(kid)} sources holds 0"
+    assert (said in page) == (null > 0)
 
 
 @pytest.mark.slow
