@@ -13,7 +13,7 @@ bounds (padded to the batch's largest grid), as torch tensors (the GPU where pre
   region in :mod:`evalkit.ergonomics`; a bed's either side) has a reachable free cell in it. A seat
   and a work surface are one workstation, as in the ergonomic loss: a seat with a work surface in
   its front region (a chair tucked under a desk) is reached from behind, and a work surface with a
-  seat in its front region is reached through that seat.
+  seat in its front region is reached through that seat (neither for sofas and coffee tables).
 - **opening clearance** (lower is better): the share of each door's swing area, the union of the
   quarter discs of radius ``w`` a leaf hinged at either jamb sweeps into the room (the hinge side
   is not in the data), and of the floor ``window_depth`` deep in front of each window, that
@@ -181,9 +181,13 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     # a seat and a work surface are one workstation, as in the ergonomic loss: a chair tucked under
     # a desk (the desk in its front region) is pulled out from behind, and a desk with a seat in its
     # front region is used from that seat
+    # (not a sofa, which is not pulled out, nor a coffee table, which stands before seats, not under them)
     ocat = _take(cat, oi)
     seat = role_table("seating", cat.device)[ocat] & (kind == ergonomics.REGION_DEFAULT) & ov
     work = role_table("work_surface", cat.device)[ocat] & ov
+    for name in ("sofa", "shaped_sofa", "coffee_table"):
+        seat &= ocat != CATEGORY_ID[name]
+        work &= ocat != CATEGORY_ID[name]
     tucked = ergonomics.pairwise_overlap(regions[:, :, None, 0], ob[:, None], seat[:, :, None] & work[:, None, :]) > 0
     tucked = tucked.any(-1)  # (B, Ko): seats whose front a work surface takes
     # a tucked seat needs its back (region 1 of a one-sided object) instead of its front

@@ -106,6 +106,15 @@ def test_a_chair_tucked_under_a_desk_is_reached_from_behind(behind):
     assert alone["access_reachable"][0] == 0.0
 
 
+def test_a_sofa_behind_a_coffee_table_keeps_its_front_as_access_side():
+    # a sofa against the wall y = 2 facing the room, a coffee table in its front region: a sofa is
+    # not pulled out from behind, and its front is reachable beside the table (x > 0.7)
+    sofa = Object("sofa", 0.0, 1.55, 2.0, 0.9, math.pi)
+    table = Object("coffee_table", 0.0, 0.6, 1.0, 0.5, math.pi)
+    v = evaluate(room(sofa, table))
+    assert v["access_reachable"][0] == 1.0
+
+
 def test_out_of_bounds_is_the_share_of_footprint_outside():
     half_out = Object("wardrobe_cabinet", 2.0, 0.0, 1.0, 0.6, -math.pi / 2)  # centred on the wall x = 2
     inside = Object("bed", -0.5, 0.5, 1.0, 1.0, FACE_UP)
