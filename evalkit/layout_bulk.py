@@ -226,6 +226,12 @@ def _floats(rows: Any, width: int, count: int) -> np.ndarray:
 
 def _fields(objs: Sequence[Any], names: Sequence[str]) -> np.ndarray:
     """The named float fields of the objects as columns ``(len(objs), len(names))``; None is NaN."""
+    if len(names) > 1:  # all at once, one tuple an object (a third faster than a pass a field)
+        try:
+            flat = np.fromiter(chain.from_iterable(map(attrgetter(*names), objs)), np.float64, len(objs) * len(names))
+            return flat.reshape(len(objs), len(names))
+        except TypeError:  # a None among them
+            pass
     out = np.empty((len(objs), len(names)), np.float64)
     for k, name in enumerate(names):
         values = map(attrgetter(name), objs)

@@ -391,3 +391,15 @@ def test_a_worker_that_dies_leaves_its_share_to_this_process(synthetic_file, sma
     results, ids = layout_bulk.map_parts(synthetic_file, _count_or_die, 2)
     assert sum(results) == 200 and ids == [lay.id for lay in read_layouts(synthetic_file)]
     assert "a worker process died" in capsys.readouterr().err
+
+
+def test_fields_reads_columns_and_none_as_nan():
+    from types import SimpleNamespace
+
+    from evalkit.layout_bulk import _fields
+
+    objs = [SimpleNamespace(a=1.0, b=2.0), SimpleNamespace(a=3.0, b=None)]
+    assert np.array_equal(_fields(objs[:1], ["a", "b"]), [[1.0, 2.0]])
+    got = _fields(objs, ["a", "b"])
+    assert got.shape == (2, 2) and got[1, 0] == 3.0 and np.isnan(got[1, 1]) and list(got[0]) == [1.0, 2.0]
+    assert np.array_equal(_fields(objs, ["a"]), [[1.0], [3.0]])
