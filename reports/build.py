@@ -149,7 +149,7 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
         text += (f" FID, FID excess and KID use a per-source subset of {n_fid} layouts spread over the floor plans "
                  "(the "
                  f"[metrics] image_layouts option), the plausibility metrics up to {n_geo} per source.")
-    kid = metrics[(metrics["metric"] == "kid") & (metrics["source"] != "ground-truth")]
+    kid = metrics[(metrics["metric"] == "kid") & (metrics["source"] != GROUND_TRUTH)]
     null = int(((kid["ci_low"] <= 0) & (kid["ci_high"] >= 0)).sum())
     if len(kid) and null:
         text += (f" At this n the KID interval of {null} of {len(kid)} sources holds 0: too few images to tell "
