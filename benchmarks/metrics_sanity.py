@@ -45,6 +45,11 @@ def _get(table: pd.DataFrame, source: str, metric: str) -> pd.Series | None:
     return rows.iloc[0] if len(rows) else None
 
 
+def _apart(a: pd.Series, b: pd.Series) -> bool:
+    """Whether two values' intervals do not meet, in either order."""
+    return bool(a.ci_high < b.ci_low or b.ci_high < a.ci_low)
+
+
 def _fmt(r: pd.Series) -> str:
     ci = "" if math.isnan(r.ci_low) else f" [{r.ci_low:.4g}, {r.ci_high:.4g}]"
     return f"{r.value:.4g}{ci} (n={int(r.n)})"
@@ -79,8 +84,7 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
         lower = LOWER_IS_WORSE.get(metric, False)
         s_worst, worst = (min if lower else max)(theirs, key=lambda t: t[1].value)
         ok = bool(mine.value < worst.value) if lower else bool(mine.value > worst.value)
-        apart = mine.ci_high < worst.ci_low or worst.ci_high < mine.ci_low
-        gap = "" if math.isnan(mine.ci_low) else f"; intervals {'apart' if apart else 'overlap'}"
+        gap = "" if math.isnan(mine.ci_low) else f"; intervals {'apart' if _apart(mine, worst) else 'overlap'}"
         out.append((f"{random} has the worst {metric} ({'lowest' if lower else 'highest'})", ok,
                     f"{random} {_fmt(mine)}; worst other: {s_worst} {_fmt(worst)}{gap}"))  # fmt: skip
     for metric in ("out_of_bounds", "navigability", "access_reachable"):
@@ -90,8 +94,7 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
             continue
         lower = LOWER_IS_WORSE.get(metric, False)
         ok = bool(a.value < b.value) if lower else bool(a.value > b.value)
-        apart = a.ci_high < b.ci_low or b.ci_high < a.ci_low
-        numbers = f"{unchecked} {_fmt(a)}; {checked} {_fmt(b)}; intervals {'apart' if apart else 'overlap'}"
+        numbers = f"{unchecked} {_fmt(a)}; {checked} {_fmt(b)}; intervals {'apart' if _apart(a, b) else 'overlap'}"
         out.append((f"{unchecked} is worse than {checked} on {metric}", ok, numbers))
     return out
 

@@ -50,6 +50,10 @@ ROLES: dict[str, frozenset[str]] = {
     "supported": frozenset({"television", "computer", "indoor_lamp"}),
     "tall": frozenset({"wardrobe_cabinet", "children_cabinet", "shelving"}),
     "opening": frozenset({"door", "window"}),
+    # the access check's workstations (evalkit.metrics.plausibility): seats pulled out from under a
+    # surface one sits at (not sofas), and those surfaces (not a coffee table, which stands before seats)
+    "pulled_out": frozenset({"chair", "lounge_chair", "armchair", "special_chair", "barstool", "ottoman"}),
+    "sat_at": frozenset({"table", "desk", "dressing_table"}),
 }  # fmt: skip
 assert all(c in CATEGORY_ID for group in ROLES.values() for c in group)
 

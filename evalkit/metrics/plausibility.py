@@ -180,19 +180,18 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     needs = rmask & (kind != ergonomics.REGION_OPENING)[..., None] & ov[..., None]  # (B, Ko, 2)
     # a seat and a work surface are one workstation, as in the ergonomic loss: a chair tucked under
     # a desk (the desk in its front region) is pulled out from behind, and a desk with a seat in its
-    # front region is used from that seat
-    # (not a sofa, which is not pulled out, nor a coffee table, which stands before seats, not under them)
+    # front region is used from that seat (the roles pulled_out and sat_at say which)
     ocat = _take(cat, oi)
-    seat = role_table("seating", cat.device)[ocat] & (kind == ergonomics.REGION_DEFAULT) & ov
-    work = role_table("work_surface", cat.device)[ocat] & ov
-    for name in ("sofa", "shaped_sofa", "coffee_table"):
-        seat &= ocat != CATEGORY_ID[name]
-        work &= ocat != CATEGORY_ID[name]
-    tucked = ergonomics.pairwise_overlap(regions[:, :, None, 0], ob[:, None], seat[:, :, None] & work[:, None, :]) > 0
-    tucked = tucked.any(-1)  # (B, Ko): seats whose front a work surface takes
+    seat = role_table("pulled_out", cat.device)[ocat] & ov
+    work = role_table("sat_at", cat.device)[ocat] & ov
+    pairs = seat[:, :, None] & work[:, None, :]  # (B, Ko, Ko): seat i, surface j
+    pairs = pairs | pairs.transpose(1, 2)
+    # each front region against the other member's footprint, once for both directions
+    meets = ergonomics.pairwise_overlap(regions[:, :, None, 0], ob[:, None], pairs) > 0
+    tucked = (meets & seat[:, :, None]).any(-1)  # (B, Ko): seats whose front a work surface takes
+    served = meets & work[:, :, None]  # (B, Ko, Ko): surface i has seat j in its front
     # a tucked seat needs its back (region 1 of a one-sided object) instead of its front
     needs = torch.stack([needs[..., 0] & ~tucked, needs[..., 1] | needs[..., 0] & tucked], -1)
-    served = ergonomics.pairwise_overlap(regions[:, :, None, 0], ob[:, None], work[:, :, None] & seat[:, None, :]) > 0
     # only the regions some object needs are tested against the grid (most objects have one side
     # or none): gathered to the front, as the objects were
     ri, rv = ergonomics.members_first(needs.reshape(B, Ko * 2))
