@@ -4,7 +4,7 @@ retrieval + random, 50 study sets rendered at 256² and 512², the simulated stu
 the report (the metrics stage is left out: at this scale it is the Inception network's hour, timed
 on its own by benchmarks/metrics.py). Prints each stage's time and the total.
 
-    .venv/bin/python benchmarks/paper_scale.py [--checkout DIR ...] [--rounds 1] [--rooms 289] ...
+    .venv/bin/python benchmarks/paper_scale.py [--checkout DIR ...] [--rounds 1] [--rooms 289] [--resume 0] ...
 
 With several ``--checkout`` (e.g. this one and a ``git worktree`` of an older commit), each round
 runs every checkout once, alternating, each from a clean folder, so that load from elsewhere on
@@ -95,25 +95,42 @@ metrics = false            # the paper's scale as issue 16 defines it; benchmark
 STAGE = re.compile(r"^\[\d+/\d+\] (.+): done in ([0-9.]+) s$")
 
 
-def run_once(checkout: Path, config: str, workers: int) -> tuple[dict[str, float], float]:
-    """Run the pipeline of ``checkout`` in a fresh folder; (stage -> seconds, wall seconds)."""
+def run_once(checkout: Path, config: str, workers: int, resume: int = 0) -> tuple[dict[str, float], float, list[str]]:
+    """Run the pipeline of ``checkout`` in a fresh folder; (stage -> seconds, wall seconds, the
+    failures it was resumed after). A run that fails is run again in its folder, up to ``resume``
+    times (the pipeline takes up where it stopped): its wall time is then the sum of its attempts,
+    the work lost with the crash and the second start included, and each stage counts the attempt
+    that finished it."""
     tmp = Path(tempfile.mkdtemp(prefix="paper-scale-"))
     try:
         cfg = tmp / "paper-scale.toml"
         cfg.write_text(config)
         env = {**os.environ, "PYTHONPATH": str(checkout)}
-        t0 = time.perf_counter()
         argv = [sys.executable, "-m", "evalkit", "pipeline", str(cfg), "--out", str(tmp / "run")]
         argv += ["--workers", str(workers)]
-        proc = subprocess.run(argv, cwd=checkout, env=env, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        if proc.returncode != 0:
+        stages: dict[str, float] = {}
+        wall, failures = 0.0, []
+        for attempt in range(resume + 1):
+            t0 = time.perf_counter()
+            proc = subprocess.run(argv, cwd=checkout, env=env, capture_output=True, text=True)
+            wall += time.perf_counter() - t0
+            stages |= {m.group(1): float(m.group(2)) for m in map(STAGE.match, proc.stdout.splitlines()) if m}
+            if proc.returncode == 0:
+                return stages, wall, failures
             tail = (proc.stdout + proc.stderr)[-3000:]
-            raise SystemExit(f"{checkout}: pipeline failed (exit status {proc.returncode}):\n{tail}")
-        stages = {m.group(1): float(m.group(2)) for m in map(STAGE.match, proc.stdout.splitlines()) if m}
-        return stages, wall
+            if attempt == resume:
+                raise SystemExit(f"{checkout}: pipeline failed (exit status {proc.returncode}):\n{tail}")
+            failures.append(_last_error(proc.stdout + proc.stderr))
+            print(f"{checkout}: the pipeline failed after {wall:.1f} s ({failures[-1]}); resuming it", flush=True)
+        raise AssertionError("unreachable")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _last_error(text: str) -> str:
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
+    hits = [ln for ln in lines if "error" in ln.lower() or "died" in ln.lower() or "corrupt" in ln.lower()]
+    return (hits or lines or ["no output"])[-1][:200]
 
 
 def main() -> None:
@@ -126,6 +143,8 @@ def main() -> None:
     ap.add_argument("--sizes", default="256, 512")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--batch", type=int, default=48, help="[generate] batch: floor plans per work item")
+    ap.add_argument("--resume", type=int, default=0,
+                    help="times a failed pipeline is run again in its folder (for older checkouts whose workers crash)")
     args = ap.parse_args()
     checkouts = [c.resolve() for c in (args.checkout or [Path(__file__).resolve().parent.parent])]
     config = CONFIG.format(rooms=args.rooms, variations=args.variations, sets=args.sets, sizes=args.sizes,
@@ -134,21 +153,28 @@ def main() -> None:
           f"at {args.sizes}; {os.cpu_count()} CPUs, {args.workers} workers, batch {args.batch}; load average "
           f"{', '.join(f'{x:.1f}' for x in os.getloadavg())} at the start")  # fmt: skip
     best: dict[Path, tuple[dict[str, float], float]] = {}
+    resumed: dict[Path, list[str]] = {}
     for r in range(args.rounds):
         for c in checkouts:
-            stages, wall = run_once(c, config, args.workers)
+            stages, wall, failures = run_once(c, config, args.workers, args.resume)
             print(f"round {r + 1}, {c}: {wall:.1f} s "
-                  f"(load average {os.getloadavg()[0]:.1f} at the end)", flush=True)  # fmt: skip
+                  f"(load average {os.getloadavg()[0]:.1f} at the end)"
+                  + (f", resumed after {len(failures)} failure(s)" if failures else ""), flush=True)  # fmt: skip
             if c not in best or wall < best[c][1]:
                 best[c] = (stages, wall)
+                resumed[c] = failures
     names = list(dict.fromkeys(n for stages, _ in best.values() for n in stages))
     width = max(len(n) for n in [*names, "total (wall)"]) + 2
     print(f"\n{'stage':<{width}}" + "".join(f"{str(c)[-28:]:>30}" for c in checkouts)
-          + ("   ratio first / others" if len(checkouts) > 1 else ""))  # fmt: skip
+          + ("   ratio others / first" if len(checkouts) > 1 else ""))  # fmt: skip
     for n in [*names, "total (wall)"]:
         vals = [best[c][1] if n == "total (wall)" else best[c][0].get(n, float("nan")) for c in checkouts]
         ratios = "".join(f"{v / vals[0]:>10.2f}x" for v in vals[1:]) if len(vals) > 1 and vals[0] else ""
         print(f"{n:<{width}}" + "".join(f"{v:>29.1f}s" for v in vals) + f"   {ratios}")
+    for c in checkouts:
+        if resumed.get(c):
+            print(f"{c}: its best round was resumed after a failure ({'; '.join(resumed[c])}); its total "
+                  "includes the work lost and the second start")  # fmt: skip
     total = best[checkouts[0]][1]
     print(f"\n{checkouts[0]}: {total / 60:.1f} min in all (target <= 8 min on an otherwise idle machine: "
           f"{'meets' if total <= 480 else 'MISSES'})")

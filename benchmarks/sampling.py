@@ -99,6 +99,22 @@ def main() -> None:
         verdict = "meets" if ratio <= 1.3 else "MISSES"
         print(f"ratio checked / unchecked, sharing {'on' if share else 'off'}: {ratio:.2f}x"
               + (f" (target <= 1.3x: {verdict}; paper 61x)" if share else ""))
+    # where the ratio comes from: a slot feeds one token a step, so a layout needs at least as many
+    # steps as it has tokens to decode one after another (a rejected object's six among them), and
+    # a step costs about the same however many slots it feeds
+    print("where the ratio comes from (sharing on):")
+    per = {}
+    for check in (False, True):
+        st = stats[check, True]
+        per[check] = sum(st.layout_steps) / max(len(st.layout_steps), 1)
+        fed = st.fed / max(st.steps, 1)
+        print(f"  {'checked  ' if check else 'unchecked'}: {per[check]:.1f} tokens a layout decoded one after "
+              f"another; {st.steps} steps at {1e3 * best[check, True] / max(st.steps, 1):.1f} ms a step, "
+              f"{fed:.0f} of {args.batch_size} slots fed a step")  # fmt: skip
+    st_c, st_u = stats[True, True], stats[False, True]
+    print(f"  ratio of tokens a layout decodes in turn {per[True] / per[False]:.2f}x, of steps "
+          f"{st_c.steps / max(st_u.steps, 1):.2f}x, of time a step "
+          f"{(best[True, True] / st_c.steps) / (best[False, True] / max(st_u.steps, 1)):.2f}x")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -161,6 +161,8 @@ class DecodeStats:
     promoted: int = 0  # waiting layouts moved to the front of the queue (a variation of theirs restarted)
     compactions: list[int] = field(default_factory=list)
     busy: list[int] = field(default_factory=list)  # slots in use at each step
+    # per job: the steps at which its layout's slot fed a token, the tokens it needed one after another
+    layout_steps: list[int] = field(default_factory=list)
 
     @property
     def tail_steps(self) -> int:
@@ -435,6 +437,7 @@ def decode(model: LayoutTransformer, bounds: tk.Bounds, jobs: list[Job], options
             shared.forget_finished(results)
     if shared is not None:
         stats.shared_rows, stats.shared_prefixes = shared.rows_copied, shared.prefixes_copied
+    stats.layout_steps += [r.steps for r in results if r is not None]
     stats.seconds += time.perf_counter() - t_start
     return results  # type: ignore[return-value]
 
