@@ -143,12 +143,11 @@ def cmd_score(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     workers = args.workers or os.cpu_count() or 1  # a file: its parts in forked processes, one per core
     # every line is read and checked before any output exists
-    df, gave_up = scoring.score_file(args.layouts, batch_size=args.batch_size, workers=workers)
+    df, gave_up = scoring.score_file(args.layouts, batch_size=args.batch_size, workers=workers, out=args.out)
     dt = time.perf_counter() - t0
-    scoring.write_scores(df, args.out)
     title = f"{args.layouts}: {len(df)} layouts" + (f", {sum(gave_up)} gave up" if any(gave_up) else "")
     print(scoring.format_summary(scoring.summary(df, gave_up=gave_up if any(gave_up) else None), title))
-    print(f"read and scored in {dt:.2f} s; wrote {args.out}")
+    print(f"read, scored and wrote {args.out} in {dt:.2f} s")
     return 0
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import io
 import math
 from collections.abc import Iterable, Sequence
 
@@ -43,22 +44,30 @@ def score_columns(columns, cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT, *, b
 
 
 def score_file(path, cfg: ergonomics.ErgoConfig = ergonomics.DEFAULT, *, batch_size: int = 1024,
-               workers: int = 1) -> tuple[pd.DataFrame, list[bool]]:  # fmt: skip
+               workers: int = 1, out=None) -> tuple[pd.DataFrame, list[bool]]:  # fmt: skip
     """:func:`score_columns` of a ``.jsonl`` file, and each layout's ``gave_up`` flag, in the file's
     order. With ``workers`` > 1 a large file is cut into runs of whole lines, each read, checked and
     scored in a process of its own (:func:`evalkit.layout_bulk.map_parts`); every value is the one
     :func:`score_columns` gives for that layout in its part (its batch holds layouts of its part). A
-    bad file raises its error before anything is returned."""
+    bad file raises its error before anything is returned or written.
+
+    With ``out``, the table is also written there as :func:`write_scores` writes it, each part's
+    rows formatted in the process that scored them."""
     from evalkit.layout_bulk import map_parts
 
-    parts, _ = map_parts(path, functools.partial(_score_part, cfg=cfg, batch_size=batch_size), workers)
+    fn = functools.partial(_score_part, cfg=cfg, batch_size=batch_size, text=out is not None)
+    parts, _ = map_parts(path, fn, workers)
     df = parts[0][0] if len(parts) == 1 else pd.concat([p[0] for p in parts], ignore_index=True)
+    if out is not None:
+        write_scores(df, out, rows=[p[2] for p in parts])
     return df, [g for p in parts for g in p[1]]
 
 
-def _score_part(columns, *, cfg: ergonomics.ErgoConfig, batch_size: int) -> tuple[pd.DataFrame, list[bool]]:
+def _score_part(columns, *, cfg: ergonomics.ErgoConfig, batch_size: int,
+                text: bool = False) -> tuple[pd.DataFrame, list[bool], str | None]:  # fmt: skip
     gave_up = [bool(meta.get("gave_up", False)) for meta in columns.metas]
-    return score_columns(columns, cfg, batch_size=batch_size), gave_up
+    df = score_columns(columns, cfg, batch_size=batch_size)
+    return df, gave_up, csv_rows(df) if text else None
 
 
 def _by_object_count(counts) -> np.ndarray:
@@ -96,12 +105,19 @@ def _floats(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().double().numpy()
 
 
-def write_scores(df: pd.DataFrame, path) -> None:
+def write_scores(df: pd.DataFrame, path, rows: Sequence[str | None] | None = None) -> None:
     """CSV with empty cells where an activity is impossible; written atomically. The bytes are
     pandas' ``to_csv(index=False, float_format="%.6g")``; columns of the kinds scores have (text,
-    whole numbers, floats) are formatted here, a column of any other kind sends the table to pandas."""
+    whole numbers, floats) are formatted here, a column of any other kind sends the table to pandas.
+    ``rows``: the table's lines after the header, already formatted by :func:`csv_rows` in runs
+    (parts of ``df`` in order); a None among them formats the whole table here."""
     from evalkit.io import atomic_write
 
+    if rows is not None and all(r is not None for r in rows) and _csv_columns(df.iloc[:0]) is not None:
+        with atomic_write(path) as fh:
+            csv.writer(fh, lineterminator="\n").writerow([str(c) for c in df.columns])
+            fh.writelines(rows)
+        return
     cells = _csv_columns(df)
     with atomic_write(path) as fh:
         if cells is None:
@@ -110,6 +126,17 @@ def write_scores(df: pd.DataFrame, path) -> None:
         out = csv.writer(fh, lineterminator="\n")
         out.writerow([str(c) for c in df.columns])
         out.writerows(zip(*cells, strict=True))
+
+
+def csv_rows(df: pd.DataFrame) -> str | None:
+    """The lines :func:`write_scores` writes after the header for the rows of ``df``; None where a
+    column is of a kind not formatted here."""
+    cells = _csv_columns(df)
+    if cells is None:
+        return None
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerows(zip(*cells, strict=True))
+    return buf.getvalue()
 
 
 def _csv_columns(df: pd.DataFrame) -> list[list[str]] | None:

@@ -347,6 +347,19 @@ def test_a_file_in_parts_scores_alike_for_any_number_of_workers(synthetic_file, 
     assert sum(results) == 200 and ids == whole["id"].tolist() and len(results) == len(cuts) - 1
 
 
+@pytest.mark.parametrize("workers", [1, 2])
+def test_scores_csv_formatted_part_by_part_is_the_whole_tables_bytes(tmp_path, synthetic_file, small_parts, workers):
+    out = tmp_path / "scores.csv"
+    table, _ = scoring.score_file(synthetic_file, batch_size=64, workers=workers, out=out)
+    assert len(layout_bulk._cuts(str(synthetic_file))) > 8  # many parts, each formatted where it was scored
+    scoring.write_scores(table, tmp_path / "whole.csv")
+    assert out.read_bytes() == (tmp_path / "whole.csv").read_bytes() == _pandas_bytes(table, tmp_path)
+    assert out.read_text().count("\n") == 201
+    # a part whose rows were not formatted (None) sends the whole table through the table's writer
+    scoring.write_scores(table, tmp_path / "mixed.csv", rows=[scoring.csv_rows(table.iloc[:10]), None])
+    assert (tmp_path / "mixed.csv").read_bytes() == out.read_bytes()
+
+
 def test_a_file_smaller_than_a_part_is_scored_whole(synthetic_file):
     table, gave = scoring.score_file(synthetic_file, batch_size=64, workers=2)
     pd.testing.assert_frame_equal(table, scoring.score_columns(read_columns(synthetic_file), batch_size=64),
