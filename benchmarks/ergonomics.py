@@ -2,8 +2,8 @@
 layouts scored one at a time through the same code, measured side by side in one run; then
 `evalkit score FILE` end to end on the same layouts written to a file, against the reader and
 writer it had before (the per-record reader, one record dict per layout, pandas' CSV writer), each
-command's start-up measured on a one-layout file and subtracted, and where the time goes; with
-`--against CHECKOUT`, that checkout's `evalkit score` runs side by side too.
+command's start-up measured on a one-layout file and subtracted (the median over rounds), and where
+the time goes; with `--against CHECKOUT`, that checkout's `evalkit score` runs side by side too.
 
     .venv/bin/python benchmarks/ergonomics.py [--rooms 10000] [--batch-size 2048] [--single 500]
                                               [--against ../evalkit-before]
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -101,19 +102,27 @@ def cli_figure(layouts, repeats: int, against: Path | None = None) -> None:
         commands = {"new": (score, ROOT), "old": ([sys.executable, __file__, "--old-score"], ROOT)}
         if against is not None:
             commands["against"] = (score, against)
-        best = {(k, f): float("inf") for k in commands for f in ("big", "tiny")}
-        for _ in range(repeats):  # interleaved, best of each
+        # interleaved; each round times every command on the big file and right after on the tiny
+        # one, and the figure is the median over rounds of the difference (a spike in either run of a
+        # round moves one difference, not the figure; the best of each file apart would pair a slow
+        # tiny run with a fast big one)
+        times = {(k, f): [] for k in commands for f in ("big", "tiny")}
+        for _ in range(repeats):
             for k, (cmd, root) in commands.items():
                 for f, path in (("big", big), ("tiny", tiny)):
-                    best[k, f] = min(best[k, f], _run([*cmd, str(path), "--out", out], root))
-        rate = {k: (len(layouts) - 1) / max(best[k, "big"] - best[k, "tiny"], 1e-9) for k in commands}
+                    times[k, f].append(_run([*cmd, str(path), "--out", out], root))
+        diff = {k: sorted(b - t for b, t in zip(times[k, "big"], times[k, "tiny"], strict=True)) for k in commands}
+        work = {k: statistics.median(diff[k]) for k in commands}
+        rate = {k: (len(layouts) - 1) / max(work[k], 1e-9) for k in commands}
         n = len(layouts)
-        print(f"\n`evalkit score FILE` on {n} layouts ({big.stat().st_size / 2**20:.1f} MiB), start-up subtracted:")
+        print(f"\n`evalkit score FILE` on {n} layouts ({big.stat().st_size / 2**20:.1f} MiB), start-up subtracted "
+              f"(median of {repeats} rounds of big file - one-layout file):")  # fmt: skip
         labels = {"old": "per-record reader, pandas writer", "against": f"the command of {against}",
                   "new": "this checkout's command"}  # fmt: skip
         for k in commands:
-            print(f"  {labels[k]:<44}{rate[k]:>10,.0f} layouts/s  ({best[k, 'big']:.2f} s - start-up "
-                  f"{best[k, 'tiny']:.2f} s)")  # fmt: skip
+            lo, hi = diff[k][len(diff[k]) // 4], diff[k][(3 * len(diff[k])) // 4]
+            print(f"  {labels[k]:<44}{rate[k]:>10,.0f} layouts/s  ({work[k]:.3f} s of work, quartiles "
+                  f"{lo:.3f}-{hi:.3f} s; start-up {statistics.median(times[k, 'tiny']):.2f} s)")  # fmt: skip
         print(f"  ratio to the per-record reader: {rate['new'] / rate['old']:.1f}x")
         if against is not None:
             print(f"  ratio to {against}: {rate['new'] / rate['against']:.2f}x")
@@ -162,7 +171,7 @@ def main() -> None:
     ap.add_argument("--single", type=int, default=300, help="layouts scored one at a time")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--cli-repeats", type=int, default=3, help="runs of each `evalkit score` command (0: skip)")
+    ap.add_argument("--cli-repeats", type=int, default=9, help="rounds of each `evalkit score` command (0: skip)")
     ap.add_argument("--against", type=Path, help="another checkout whose `evalkit score` runs side by side")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
