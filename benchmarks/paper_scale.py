@@ -110,19 +110,18 @@ def run_once(checkout: Path, config: str, workers: int, resume: int = 0) -> tupl
         argv += ["--workers", str(workers)]
         stages: dict[str, float] = {}
         wall, failures = 0.0, []
-        for attempt in range(resume + 1):
+        while True:
             t0 = time.perf_counter()
             proc = subprocess.run(argv, cwd=checkout, env=env, capture_output=True, text=True)
             wall += time.perf_counter() - t0
             stages |= {m.group(1): float(m.group(2)) for m in map(STAGE.match, proc.stdout.splitlines()) if m}
             if proc.returncode == 0:
                 return stages, wall, failures
-            tail = (proc.stdout + proc.stderr)[-3000:]
-            if attempt == resume:
-                raise SystemExit(f"{checkout}: pipeline failed (exit status {proc.returncode}):\n{tail}")
-            failures.append(_last_error(proc.stdout + proc.stderr))
+            output = proc.stdout + proc.stderr
+            if len(failures) == resume:
+                raise SystemExit(f"{checkout}: pipeline failed (exit status {proc.returncode}):\n{output[-3000:]}")
+            failures.append(_last_error(output))
             print(f"{checkout}: the pipeline failed after {wall:.1f} s ({failures[-1]}); resuming it", flush=True)
-        raise AssertionError("unreachable")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

@@ -103,19 +103,17 @@ def main() -> None:
     # steps as it has tokens to decode one after another (a rejected object's six among them), and
     # a step costs about the same however many slots it feeds
     print("where the ratio comes from (sharing on):")
-    per = {}
+    per, step_ms = {}, {}
     for check in (False, True):
         st = stats[check, True]
         per[check] = sum(st.layout_steps) / max(len(st.layout_steps), 1)
-        fed = st.fed / max(st.steps, 1)
+        step_ms[check] = 1e3 * best[check, True] / max(st.steps, 1)
         print(f"  {'checked  ' if check else 'unchecked'}: {per[check]:.1f} tokens a layout decoded one after "
-              f"another; {st.steps} steps at {1e3 * best[check, True] / max(st.steps, 1):.1f} ms a step, "
-              f"{fed:.0f} of {args.batch_size} slots fed a step")  # fmt: skip
-    st_c, st_u = stats[True, True], stats[False, True]
+              f"another; {st.steps} steps at {step_ms[check]:.1f} ms a step, "
+              f"{st.fed / max(st.steps, 1):.0f} of {args.batch_size} slots fed a step")  # fmt: skip
     print(f"  ratio of tokens a layout decodes in turn {per[True] / per[False]:.2f}x, of steps "
-          f"{st_c.steps / max(st_u.steps, 1):.2f}x, of time a step "
-          f"{(best[True, True] / st_c.steps) / (best[False, True] / max(st_u.steps, 1)):.2f}x")  # fmt: skip
-
+          f"{stats[True, True].steps / max(stats[False, True].steps, 1):.2f}x, of time a step "
+          f"{step_ms[True] / step_ms[False]:.2f}x")  # fmt: skip
 
 if __name__ == "__main__":
     main()

@@ -113,19 +113,14 @@ def write_scores(df: pd.DataFrame, path, rows: Sequence[str | None] | None = Non
     (parts of ``df`` in order); a None among them formats the whole table here."""
     from evalkit.io import atomic_write
 
-    if rows is not None and all(r is not None for r in rows) and _csv_columns(df.iloc[:0]) is not None:
-        with atomic_write(path) as fh:
-            csv.writer(fh, lineterminator="\n").writerow([str(c) for c in df.columns])
-            fh.writelines(rows)
-        return
-    cells = _csv_columns(df)
+    if rows is None or any(r is None for r in rows):
+        rows = [csv_rows(df)]
     with atomic_write(path) as fh:
-        if cells is None:
+        if rows[0] is None:
             df.to_csv(fh, index=False, float_format="%.6g", lineterminator="\n")
             return
-        out = csv.writer(fh, lineterminator="\n")
-        out.writerow([str(c) for c in df.columns])
-        out.writerows(zip(*cells, strict=True))
+        csv.writer(fh, lineterminator="\n").writerow([str(c) for c in df.columns])
+        fh.writelines(rows)
 
 
 def csv_rows(df: pd.DataFrame) -> str | None:

@@ -138,9 +138,8 @@ def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], ou
             "KL is KL(ground truth || source) of furniture-category frequencies; navigability is the share of free "
             "floor (a person's radius clear of walls and furniture) reachable from the doors, access whether "
             "every object's access side is reachable (a chair tucked under a desk from behind, the desk through its "
-            "chair), "
-            "openings blocked the "
-            "share of door swings and window fronts under furniture, out of bounds the share of footprint outside the "
+            "chair), openings blocked the share of door swings and window fronts under furniture, out of bounds "
+            "the share of footprint outside the "
             f"floor plan. The ground-truth rows of FID, FID excess and KID compare it with {gt_is}, that of category "
             "KL two halves of its floor plans: what two samples of one distribution reach at that n.")
     n_fid = int(metrics.loc[metrics["metric"] == "fid", "n"].max()) if "fid" in present else 0
