@@ -78,6 +78,9 @@ ensure_venv() {
     echo "uv could not be installed: installing the rest with pip"
     pip_quiet install -q --disable-pip-version-check --no-compile -e "$spec"
   fi
+  # clean-fid for the tests that compare FID with it (tests/metrics/test_cleanfid.py), without its
+  # requirements: torchvision's wheels do not import beside this torch, and the tests need none of it.
+  [ "$extras" != dev ] || pip_quiet install -q --disable-pip-version-check --no-compile --no-deps clean-fid==0.1.35
   wait "$warm" || true
   echo "$want" > "$stamp"
 }

@@ -5,11 +5,23 @@ numbers and PASS or FAIL:
    ground truth against the ground truth resampled (the training split) hold 0 within their
    intervals (plain FID, biased upward at small n, and FID∞ where computed are printed beside
    them; they are not expected to at a demo's n);
-2. the ``random`` sentinel is the worst source on FID, KID, SCA, navigability and access (FID
-   excess is a test statistic, how far FID sits above its same-distribution null, and that null
-   widens with a source's own spread: it tells whether two sets differ, not which differs more);
-3. the source without the intersection check is worse than the one with it on out-of-bounds,
-   navigability and access.
+2. the ``random`` sentinel is the worst source on FID, KID, SCA and access (FID excess is a test
+   statistic, how far FID sits above its same-distribution null, and that null widens with a
+   source's own spread: it tells whether two sets differ, not which differs more);
+3. the source without the intersection check is worse than the one with it on out-of-bounds and
+   access;
+4. ``random`` and the source without the intersection check are the worst on valid_navigable (the
+   share of layouts free of collisions and of furniture out of the room, every access side
+   reached: :mod:`evalkit.metrics.plausibility`), each with its interval apart from every checked
+   source's (``--checked-sources``; by default every source but those two, the ground truth and
+   ``retrieval``, whose training rooms moved into another floor plan are not checked either); the
+   others' valid_navigable and every source's pooled share of objects reachable (``reachable``)
+   are printed beside it.
+
+Navigability itself is not expected to rank them: furniture piled on other furniture or pushed
+out of the room frees floor, so the field's navigability rewards exactly what these two sources
+do wrong. Access (every access side reached) does not reward it, though a pile that frees a
+passage can help it: its statements stay.
 
 With ``--real N`` it also draws 2N rooms of the run's training split, splits them into two
 disjoint halves and prints FID, FID∞ and KID of one half against the other at several n up to N:
@@ -37,7 +49,12 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-LOWER_IS_WORSE = {"sca": False, "navigability": True, "access_reachable": True}  # higher is worse otherwise
+LOWER_IS_WORSE = {"sca": False, "navigability": True, "access_reachable": True, "valid_navigable": True,
+                  "reachable": True}  # higher is worse otherwise
+UNCHECKED_WORST = ("valid_navigable",)  # where the sources without the intersection check rank last
+# placed without the intersection check, yet no subject of statement 4: retrieval moves training rooms, which
+# collide as often as the data set's, into another floor plan
+NOT_CHECKED = ("retrieval",)
 
 
 def _get(table: pd.DataFrame, source: str, metric: str) -> pd.Series | None:
@@ -55,9 +72,13 @@ def _fmt(r: pd.Series) -> str:
     return f"{r.value:.4g}{ci} (n={int(r.n)})"
 
 
-def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -> list[tuple[str, object, str]]:
+def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str,
+               checked_sources: Sequence[str] | None = None) -> list[tuple[str, object, str]]:  # fmt: skip
     """``(statement, passed, numbers)`` for each check; passed is None when a value is missing and
-    "info" for a number printed beside a check, not expected to pass."""
+    "info" for a number printed beside a check, not expected to pass. ``checked_sources``: the
+    sources placed with the intersection check that ``random`` and ``unchecked`` are held against
+    on valid_navigable (default: every source but those two, the ground truth and
+    :data:`NOT_CHECKED`)."""
     out: list[tuple[str, object, str]] = []
     gt = "ground-truth"
     info = {"fid": " (plain FID, biased upward at small n: for comparison)",
@@ -72,7 +93,7 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
         note = info.get(metric, "")
         out.append((f"{metric}(ground truth, ground truth resampled) holds 0 in its interval{note}", ok, _fmt(r)))
     others = sorted(set(table["source"]) - {gt, random})
-    for metric in ("fid", "fid_inf", "kid", "sca", "navigability", "access_reachable"):
+    for metric in ("fid", "fid_inf", "kid", "sca", "access_reachable"):
         mine = _get(table, random, metric)
         if metric == "fid_inf" and mine is None:
             continue
@@ -87,7 +108,7 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
         gap = "" if math.isnan(mine.ci_low) else f"; intervals {'apart' if _apart(mine, worst) else 'overlap'}"
         out.append((f"{random} has the worst {metric} ({'lowest' if lower else 'highest'})", ok,
                     f"{random} {_fmt(mine)}; worst other: {s_worst} {_fmt(worst)}{gap}"))  # fmt: skip
-    for metric in ("out_of_bounds", "navigability", "access_reachable"):
+    for metric in ("out_of_bounds", "access_reachable"):
         a, b = _get(table, unchecked, metric), _get(table, checked, metric)
         if a is None or b is None:
             out.append((f"{unchecked} is worse than {checked} on {metric}", None, "no value"))
@@ -96,29 +117,58 @@ def statements(table: pd.DataFrame, random: str, checked: str, unchecked: str) -
         ok = bool(a.value < b.value) if lower else bool(a.value > b.value)
         numbers = f"{unchecked} {_fmt(a)}; {checked} {_fmt(b)}; intervals {'apart' if _apart(a, b) else 'overlap'}"
         out.append((f"{unchecked} is worse than {checked} on {metric}", ok, numbers))
+    # the sources placed without the intersection check against every source placed with it
+    unchecked_sources = [random, unchecked]
+    if checked_sources is None:
+        checked_sources = sorted(set(table["source"]) - {gt, *unchecked_sources, *NOT_CHECKED})
+    for metric in UNCHECKED_WORST:
+        lower = LOWER_IS_WORSE.get(metric, False)
+        theirs = [(s, _get(table, s, metric)) for s in checked_sources]
+        theirs = [(s, r) for s, r in theirs if r is not None and not math.isnan(r.value)]
+        for src in unchecked_sources:
+            text = f"{src} is worse on {metric} than every checked source, intervals apart"
+            mine = _get(table, src, metric)
+            if mine is None or math.isnan(mine.value) or not theirs:
+                out.append((text, None, "no value"))
+                continue
+            # the checked interval that comes nearest; worse and apart from it is worse and apart from all
+            if lower:
+                s_best, nearest = min(theirs, key=lambda t: t[1].ci_low)
+                ok = mine.value < min(r.value for _, r in theirs) and mine.ci_high < nearest.ci_low
+            else:
+                s_best, nearest = max(theirs, key=lambda t: t[1].ci_high)
+                ok = mine.value > max(r.value for _, r in theirs) and mine.ci_low > nearest.ci_high
+            out.append((text, bool(ok),
+                        f"{src} {_fmt(mine)}; nearest checked: {s_best} {_fmt(nearest)}"))  # fmt: skip
+    compared = [*unchecked_sources, *checked_sources]
+    rest = sorted(set(table["source"]) - set(compared))
+    for metric, names, text in (("valid_navigable", rest, "valid_navigable of the sources not compared"),
+                                ("reachable", compared + rest, "share of generated objects reachable (pooled)")):
+        rows = [(src, _get(table, src, metric)) for src in names]
+        rows = [f"{src} {_fmt(r)}" for src, r in rows if r is not None]
+        if rows:
+            out.append((text, "info", "; ".join(rows)))
     return out
 
 
 def real_against_real(run_dir: Path, n: int, seed: int, draws: int = 0) -> None:
     """FID, FID excess, FID∞ and KID between two disjoint samples of training-split rooms at several n."""
     from evalkit.metrics import distribution, stage
-    from evalkit.metrics.inception import FeatureCache, Inception
+    from evalkit.metrics.context import RESAMPLED, Context, floor_plan
+    from evalkit.metrics.options import MetricsOptions
     from evalkit.run import RunFolder
 
     run = RunFolder(run_dir)
-    opts = stage.options_for(run)
-    rooms = stage.training_layouts(run, 2 * n, seed + 1)
+    opts = MetricsOptions(stage.options_for(run).to_json() | {"seed": seed + 1})
+    ctx = Context(run, opts, [], {})
+    rooms = ctx.training(2 * n)
     if not rooms or len(rooms) < 8:
         print(f"--real: {run_dir} has no training split to draw from")
         return
-    net = Inception(opts.inception)
-    cache = FeatureCache(stage.metrics_dir(run) / "features" / net.sha1[:12])
-    images = stage.Images(run, opts.image_size)
-    index, hashes = images.draw(stage.RESAMPLED, rooms)
-    feats = stage.inception_features(net, cache, index, hashes, progress=True)
+    feats = ctx.features(RESAMPLED, rooms)
     half = len(rooms) // 2
     a, b = feats[:half], feats[half : 2 * half]
-    ga, gb = [stage._floor_plan(x) for x in rooms[:half]], [stage._floor_plan(x) for x in rooms[half : 2 * half]]
+    ga, gb = [floor_plan(x) for x in rooms[:half]], [floor_plan(x) for x in rooms[half : 2 * half]]
     rng = np.random.default_rng(seed)
     print(f"\ntwo disjoint samples of training-split rooms ({half} each); the true value of every row is 0")
     print(f"{'n':>5}{'FID':>10}{'FID excess [80 %]':>28}{'FID∞ [80 % interval]':>32}{'KID ± sd':>26}")
@@ -160,6 +210,9 @@ def main() -> int:
     ap.add_argument("--random", default="random", help="the sentinel source")
     ap.add_argument("--checked", default="layoutenhancer-full")
     ap.add_argument("--unchecked", default="layoutenhancer-full-nocheck")
+    ap.add_argument("--checked-sources", default=None, metavar="A,B,...",
+                    help="the sources placed with the intersection check (default: all but the ground truth, "
+                         "the sentinel, the unchecked source and retrieval)")
     ap.add_argument("--real", type=int, default=0, help="also compare two samples of N training rooms each")
     ap.add_argument("--no-compute", action="store_true", help="read RUN/metrics.csv as it is")
     ap.add_argument("--coverage", type=int, default=0, metavar="DRAWS",
@@ -171,7 +224,8 @@ def main() -> int:
     if not args.no_compute:
         stage.metrics_run(args.run, progress=False)
     table = pd.read_csv(args.run / "metrics.csv")
-    results = statements(table, args.random, args.checked, args.unchecked)
+    checked_sources = None if args.checked_sources is None else [x for x in args.checked_sources.split(",") if x]
+    results = statements(table, args.random, args.checked, args.unchecked, checked_sources)
     for text, ok, numbers in results:
         label = {None: "SKIP", "info": "INFO", True: "PASS", False: "FAIL"}[ok]
         print(f"{label}  {text}\n      {numbers}")

@@ -174,6 +174,7 @@ class SectionSpec:
 
     keys: Mapping[str, Key | None]
     check: Callable[[Section], Any] | None = None
+    open_keys: bool = False  # plug-ins add keys beyond ``keys``: ``check`` alone refuses unknown ones
 
 
 SECTIONS: dict[str, SectionSpec] = {}
@@ -189,11 +190,13 @@ SECTION_MODULES = (
 )
 
 
-def register_section(name: str, keys: Mapping[str, Key | None], check: Callable[[Section], Any] | None = None) -> None:
-    """Declare section ``[name]`` of the run configuration (its owner calls this once)."""
+def register_section(name: str, keys: Mapping[str, Key | None], check: Callable[[Section], Any] | None = None, *,
+                     open_keys: bool = False) -> None:  # fmt: skip
+    """Declare section ``[name]`` of the run configuration (its owner calls this once). With
+    ``open_keys``, plug-ins declare keys of the section too and ``check`` alone refuses unknown keys."""
     if name in SECTIONS and SECTIONS[name].keys != keys:
         raise ValueError(f"config section [{name}] is declared twice")
-    SECTIONS[name] = SectionSpec(dict(keys), check)
+    SECTIONS[name] = SectionSpec(dict(keys), check, open_keys)
 
 
 def sections() -> dict[str, SectionSpec]:
@@ -210,7 +213,8 @@ def sections() -> dict[str, SectionSpec]:
 def check_section(section: Section) -> dict[str, Any]:
     """Check a declared section completely; returns its declared keys' values, defaults filled in."""
     spec = sections()[section.name]
-    section.check_keys(spec.keys)
+    if not spec.open_keys:
+        section.check_keys(spec.keys)
     out = {k: section.take(k, key) for k, key in spec.keys.items() if key is not None}
     if spec.check is not None:
         try:

@@ -127,66 +127,179 @@ def _ergo_cards(headline: dict[str, Any]) -> list[dict[str, str]]:
     return cards
 
 
-def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], out: Path, headline: dict) -> dict:
-    """The "Distribution and plausibility" section: every number from metrics.csv."""
+def _and(items) -> str:
+    """``a``, ``a and b``, ``a, b and c``."""
+    items = list(items)
+    if len(items) < 2:
+        return "".join(items)
+    return ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def _sentence(text: str) -> str:
+    text = text.strip()
+    return text[:1].upper() + text[1:] + ("" if text.endswith(".") else ".")
+
+
+def _method_text(method: str) -> str:
+    """``clean-fid clean`` as ``clean-fid's clean mode``; any other method as metrics.csv says it."""
+    tool, _, mode = method.partition(" ")
+    return f"clean-fid's {mode} mode" if tool == "clean-fid" and mode else method
+
+
+GT_COMPARES = {"resampled": "as many rooms of the data set's training split (the ground truth resampled)",
+               "halves": "two halves of its floor plans"}  # fmt: skip
+GT_LABELS = {"resampled": "ground truth, resampled", "halves": "ground truth, half vs half"}
+
+
+def _ground_truth_text(kinds: dict[str, str | None], infos: dict) -> str:
+    """What the ground-truth rows compare, from :func:`reports.tables.ground_truth_kind` per metric."""
+    parts = []
+    for kind in ("resampled", "halves"):
+        labels = [infos[m].label for m, k in kinds.items() if k == kind]
+        if labels:
+            rows = "row" if len(labels) == 1 else "rows"
+            parts.append((rows, labels, GT_COMPARES[kind]))
+    own = [infos[m].label for m, k in kinds.items() if k == "own"]
+    text = ""
+    for i, (rows, labels, what) in enumerate(parts):
+        if not i:
+            verb = "compares" if rows == "row" else "compare"
+            text = f" The ground-truth {rows} of {_and(labels)} {verb} it with {what}"
+        else:
+            text += f", {'that' if rows == 'row' else 'those'} of {_and(labels)} {what}"
+    if text:
+        text += ": what two samples of one distribution reach at that n."
+    if own:
+        text += (f" The ground truth's {'row' if len(own) == 1 else 'rows'} of {_and(own)} "
+                 f"{'is' if len(own) == 1 else 'are'} the value of its own layouts.")  # fmt: skip
+    return text
+
+
+def _n_text(ours: pd.DataFrame, infos: dict) -> str:
+    """The n of each metric over the generated sources' rows (a range where they differ)."""
+    groups: dict[str, list[str]] = {}
+    for m, info in infos.items():
+        ns = ours.loc[(ours["metric"] == m) & (ours["source"] != GROUND_TRUTH), "n"].astype(int)
+        if len(ns):
+            lo, hi = int(ns.min()), int(ns.max())
+            groups.setdefault(str(lo) if lo == hi else f"{lo}–{hi}", []).append(info.label)
+    if not groups:
+        return ""
+    if len(groups) == 1:
+        [(n, _)] = groups.items()
+        return f" Every metric has n = {n} for each generated source."
+    said = "; ".join(f"{n} for {_and(labels)}" for n, labels in groups.items())
+    return f" Per generated source, n = {said}."
+
+
+def _reference_text(ours: pd.DataFrame, infos: dict) -> str:
+    """How many generated sources' intervals hold each metric's reference value (0 for KID)."""
+    said = []
+    for m, info in infos.items():
+        if info.reference is None:
+            continue
+        part = ours[(ours["metric"] == m) & (ours["source"] != GROUND_TRUTH) & ours["ci_low"].notna()]
+        null = int(((part["ci_low"] <= info.reference) & (part["ci_high"] >= info.reference)).sum())
+        if len(part) and null:
+            said.append(f"the {info.label} interval of {null} of {len(part)} sources holds "
+                        f"{tables.target_text(info.reference * info.scale)}")  # fmt: skip
+    if not said:
+        return ""
+    return (f" At this n {_and(said)}: too few images to tell those sources from the ground truth, or to rank "
+            f"them, by {'that metric' if len(said) == 1 else 'these metrics'}.")  # fmt: skip
+
+
+def _methods_text(metrics: pd.DataFrame, infos: dict) -> str:
+    """How the numbers were computed, from metrics.csv's method column."""
+    by: dict[str, list[str]] = {}
+    for m in infos:
+        for method in dict.fromkeys(metrics.loc[metrics["metric"] == m, "method"]):
+            if method:
+                by.setdefault(method, []).append(m)
+    said = []
+    for method, names in by.items():
+        labels = _and(infos[m].label for m in names)
+        if _method_text(method) != method:
+            said.append(f"{labels} in {_method_text(method)}")
+        elif all(infos[m].figure == "sca" for m in names):
+            said.append(f"the classifier of {labels}: {method}")
+        else:
+            said.append(f"{labels}: {method}")
+    return f" Methods: {'; '.join(said)}." if said else ""
+
+
+def _protocols_text(metrics: pd.DataFrame, infos: dict) -> str:
+    """Which protocols metrics.csv holds and what the other protocols' rows are."""
+    others = [p for p in tables.protocols(metrics) if p != "evalkit"]
+    if not others:
+        return " Every row is evalkit's, each value with the interval the table's note names."
+    said = []
+    for p in others:
+        part = metrics[metrics["protocol"] == p]
+        labels = _and(infos[m].label for m in dict.fromkeys(part["metric"]))
+        how = ", ".join(dict.fromkeys(x for x in part["interval"] if x))
+        title = tables.PROTOCOL_TITLES.get(p, f"{p} protocol")
+        said.append(f"{labels} under the {title}" + (f" ({how})" if how else ""))
+    return (f" Beside evalkit's rows, metrics.csv gives {'; '.join(said)}: hollow squares beside evalkit's dots in "
+            "the charts, and a table of their own below evalkit's.")  # fmt: skip
+
+
+def _metrics_section(run: RunFolder, metrics: pd.DataFrame, order: list[str], out: Path, headline: dict,
+                     cfg: dict | None = None) -> dict:  # fmt: skip
+    """The "Distribution and plausibility" section: every number, label and sentence from
+    metrics.csv and each metric's class (:func:`reports.tables.metric_info`; a class the run's
+    ``[metrics] metrics`` names as ``module:Class`` is found through ``cfg``)."""
     src = tables.rel(run, run.root / "metrics.csv")
     _write_table(metrics, out / "tables" / "metrics.csv")
-    wide = tables.metrics_by_source(metrics)
-    _write_table(wide, out / "tables" / "metrics_by_source.csv")
-    present = set(metrics["metric"])
-    figs = []
+    infos = tables.metric_infos(metrics, tables.run_metric_classes(cfg or {}))
+    ours = metrics[metrics["protocol"] == "evalkit"]
     resampled = (run.root / "metrics" / "topdown" / "ground-truth-resampled").is_dir()
-    gt_is = ("as many rooms of the data set's training split (the ground truth resampled)" if resampled
-             else "two halves of its own floor plans")  # fmt: skip
-    if present & {"fid", "fid_excess", "fid_inf", "kid"}:
-        label = "ground truth, resampled" if resampled else "ground truth, half vs half"
-        figs.append({**figures.fid_kid_chart(metrics, order, out / "figures", gt_label=label),
-                     "alt": "FID, FID excess and KID per source", "table": "metrics.csv", "source": src,
-                     "caption": f"FID, FID excess and KID of each source's top-down images against the ground truth's; "
-                                f"the ground-truth row compares it with {gt_is}."})  # fmt: skip
-    if "sca" in present:
-        figs.append({**figures.sca_chart(metrics, order, out / "figures"), "alt": "scene classification accuracy",
-                     "table": "metrics.csv", "source": src,
-                     "caption": "Scene classification accuracy per source; the dashed line is 50 %."})  # fmt: skip
-    if present & {"navigability", "opening_clearance", "out_of_bounds"}:
-        figs.append({**figures.plausibility_chart(metrics, order, out / "figures"), "alt": "plausibility per source",
-                     "table": "metrics.csv", "source": src,
-                     "caption": "Geometric plausibility per layout: means with 80 % intervals."})  # fmt: skip
-    n = metrics.groupby("metric")["n"].max().to_dict()
-    text = ("The metrics the field reports beside a user study (evalkit metrics). FID and KID compare Inception "
-            "features of 256² top-down images with the ground truth's (n images per source beside every value; FID "
-            "is biased upward at small n, KID is not; FID excess is FID less what two samples of one distribution "
-            "give at the same n, from random splits of the pooled images, so 0 means as alike as that); SCA is "
-            "the balanced test accuracy of a small CNN telling a source's "
-            "images from real rooms' (the ground truth and, where the data set has one, its training split) over 5 "
-            "folds split by floor plan (50 % = indistinguishable); category "
-            "KL is KL(ground truth || source) of furniture-category frequencies; navigability is the share of free "
-            "floor (a person's radius clear of walls and furniture) reachable from the doors, access whether "
-            "every object's access side is reachable (a chair tucked under a desk from behind, the desk through its "
-            "chair), openings blocked the share of door swings and window fronts under furniture, out of bounds "
-            "the share of footprint outside the "
-            f"floor plan. The ground-truth rows of FID, FID excess and KID compare it with {gt_is}, that of category "
-            "KL two halves of its floor plans: what two samples of one distribution reach at that n.")
-    n_fid = int(metrics.loc[metrics["metric"] == "fid", "n"].max()) if "fid" in present else 0
-    n_geo = int(n.get("navigability", 0))
-    if n_fid and n_geo and n_fid < n_geo:
-        text += (f" FID, FID excess and KID use a per-source subset of {n_fid} layouts spread over the floor plans "
-                 "(the "
-                 f"[metrics] image_layouts option), the plausibility metrics up to {n_geo} per source.")
-    kid = metrics[(metrics["metric"] == "kid") & (metrics["source"] != GROUND_TRUTH)]
-    null = int(((kid["ci_low"] <= 0) & (kid["ci_high"] >= 0)).sum())
-    if len(kid) and null:
-        text += (f" At this n the KID interval of {null} of {len(kid)} sources holds 0: too few images to tell "
-                 "those sources from the ground truth, or to rank them, by KID.")
-    n_sca = int(n.get("sca", 0))
-    if n_sca and n_geo and n_sca < n_geo:
-        text += f" SCA uses a per-source subset of {n_sca} layouts (the [metrics] sca_layouts option)."
+    kinds = {m: tables.ground_truth_kind(metrics, m, resampled, infos[m]) for m in infos}
+    figs = []
+    for group in figures.CHART_TITLES:
+        names = figures.chart_metrics(metrics, group, infos)
+        if not names:
+            continue
+        labels = _and(infos[m].shown for m in names)
+        compared = {kinds[m] for m in names} - {None}
+        gt_label = GT_LABELS.get(next(iter(compared)), GROUND_TRUTH) if len(compared) == 1 else GROUND_TRUTH
+        paths = figures.metric_chart(metrics, order, out / "figures", group, gt_label=gt_label, infos=infos)
+        caption = f"{labels} per source, each with the interval its axis names"
+        refs: dict[str, list[str]] = {}
+        for m in names:
+            if infos[m].reference is not None:
+                refs.setdefault(tables.target_text(infos[m].reference * infos[m].scale), []).append(infos[m].shown)
+        if refs:
+            lines = _and(f"{ref} ({_and(labels)})" for ref, labels in refs.items())
+            caption += f"; the dashed {'line marks' if len(refs) == 1 else 'lines mark'} {lines}"
+        if len(compared) == 1 and next(iter(compared)) in GT_COMPARES:
+            caption += f"; the ground-truth row compares it with {GT_COMPARES[next(iter(compared))]}"
+        others = [p for p in tables.protocols(metrics[metrics["metric"].isin(names)]) if p != "evalkit"]
+        if others:
+            caption += "; hollow squares: " + _and(tables.PROTOCOL_TITLES.get(p, f"{p} protocol") for p in others)
+        figs.append({**paths, "alt": f"{figures.CHART_TITLES[group]} per source: {labels}", "table": "metrics.csv",
+                     "source": src, "caption": _sentence(caption)})  # fmt: skip
+    text = "The metrics the field reports beside a user study (evalkit metrics), in metrics.csv's order."
+    for m, info in infos.items():
+        if not info.known:
+            text += (f" {m}: a metric this installation does not know (its plug-in is not installed here), shown "
+                     "in the table by its name.")  # fmt: skip
+        else:
+            text += " " + _sentence(info.describe or f"{info.label}, {info.direction}")
+    more = _methods_text(metrics, infos) + _protocols_text(metrics, infos) + _n_text(ours, infos)
+    more += _ground_truth_text(kinds, infos) + _reference_text(ours, infos)
+    tabs = []
+    for p in tables.protocols(metrics):
+        file = "metrics_by_source.csv" if p == "evalkit" else f"metrics_by_source_{safe_name(p)}.csv"
+        _write_table(tables.metrics_raw_by_source(metrics, p), out / "tables" / file)
+        tabs.append({"file": file, "source": src, "html": _html_table(tables.metrics_by_source(metrics, p, infos)),
+                     "title": tables.table_title(p),
+                     "note": "; ".join(x for x in (tables.interval_note(metrics, p, infos),
+                                                   "the CSV keeps metrics.csv's raw values") if x)})  # fmt: skip
     headline["metrics"] = {m: dict(zip(part["source"], part["value"], strict=True))
-                           for m, part in metrics.groupby("metric", sort=False)}  # fmt: skip
-    return {"id": "metrics", "title": "Distribution and plausibility", "text": text, "figures": figs,
-            "tables": [{"file": "metrics_by_source.csv", "source": src, "html": _html_table(wide),
-                        "note": "value [interval] (n)"}]}  # fmt: skip
-
+                           for m, part in ours.groupby("metric", sort=False)}  # fmt: skip
+    return {"id": "metrics", "title": "Distribution and plausibility", "text": text, "paragraphs": [more.strip()],
+            "figures": figs, "tables": tabs}
 
 
 def _example_rows(run: RunFolder, sets: pd.DataFrame | None, cfg: dict, order: list[str], out: Path,
@@ -436,7 +549,7 @@ def build_report(run_dir: str | Path, *, examples: int = 4) -> Path:
     # distribution and plausibility metrics (evalkit metrics)
     metrics = tables.read_metrics(run)
     if metrics is not None:
-        sections.append(_metrics_section(run, metrics, order, out, headline))
+        sections.append(_metrics_section(run, metrics, order, out, headline, cfg))
         sources_used.append(tables.rel(run, run.root / "metrics.csv"))
 
     render_rows = examples_rows.result()  # the plans drawn beside the figures

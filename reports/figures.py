@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -14,6 +15,7 @@ import pandas as pd  # noqa: E402
 
 from evalkit.io import atomic_write  # noqa: E402
 from evalkit.run import GROUND_TRUTH  # noqa: E402
+from reports import tables  # noqa: E402
 
 GT_COLOR, OTHER_COLOR, ACCENT = "#444444", "#2f6db5", "#c0392b"
 
@@ -192,65 +194,126 @@ def category_chart(freq: pd.DataFrame, out_dir: Path) -> dict[str, str]:
     return _save(fig, out_dir, "category_frequencies")
 
 
-def _interval_panel(ax, part: pd.DataFrame, order: list[str], xlabel: str, zero: float | None = None,
-                    gt_label: str = GROUND_TRUTH) -> None:  # fmt: skip
-    """One metric per source: a dot with its interval, ground truth in grey."""
-    part = part.set_index("source").reindex([s for s in order if s in set(part["source"])])
-    y = np.arange(len(part))[::-1]
-    for yi, (s, r) in zip(y, part.iterrows(), strict=True):
-        color = GT_COLOR if s == GROUND_TRUTH else OTHER_COLOR
-        lo, hi = r["value"] - r["ci_low"], r["ci_high"] - r["value"]
-        err = None if np.isnan(lo) else [[max(lo, 0)], [max(hi, 0)]]
-        ax.errorbar(r["value"], yi, xerr=err, fmt="o", color=color, ecolor="black", capsize=3, lw=1)
-        ax.annotate(f"n={int(r['n'])}", (r["value"], yi), textcoords="offset points", xytext=(0, 6), fontsize=6,
-                    ha="center", color="#5a6275")  # fmt: skip
-    if zero is not None:
-        ax.axvline(zero, color=GT_COLOR, ls="--", lw=1)
-    labels = [gt_label if s == GROUND_TRUTH else s for s in part.index]
-    ax.set_yticks(y, labels, fontsize=8)
-    ax.set_xlabel(xlabel, fontsize=8)
+PRINT_WIDTH = 7.0  # inches: the widest the report shows a figure; its text is 8 pt or more there
+PANELS_A_ROW = 3
+CHART_FONTS = {"font.size": 8, "axes.titlesize": 9, "axes.labelsize": 8, "xtick.labelsize": 8,
+               "ytick.labelsize": 8, "legend.fontsize": 8}  # fmt: skip
+CHART_TITLES = {"distribution": "distribution metrics", "sca": "scene classification", "plausibility": "plausibility"}
+"""What each chart of the metrics shows (its alt text), by figure group
+(:data:`evalkit.metrics.base.FIGURES`)."""
+MUTED = "#5a6275"
+
+
+def chart_metrics(metrics: pd.DataFrame, group: str, infos: tables.Infos | None = None) -> list[str]:
+    """The metrics of ``metrics`` whose class puts them in the chart ``group``, in metrics.csv's order."""
+    infos = tables.metric_infos(metrics) if infos is None else infos
+    return [m for m, info in infos.items() if info.figure == group and (metrics["metric"] == m).any()]
+
+
+def _axis_text(metrics: pd.DataFrame, info: tables.MetricInfo) -> str:
+    """A panel's axis label: the metric's direction and what its evalkit interval is."""
+    gen, gt = tables.interval_texts(metrics, info.name)
+    parts = [info.direction, *gen] + [f"ground truth: {x}" for x in gt]
+    return "; ".join(p for p in parts if p)
+
+
+def _dots(ax, part: pd.DataFrame, y_of: dict[str, float], scale: float, *, hollow: bool, n: bool) -> None:
+    """One marker per row of ``part`` with its interval (ground truth in grey); ``n`` above it. A
+    row without a value (too few images, say) says so at the left of its line."""
+    for r in part.itertuples(index=False):
+        v, lo, hi = (float(x) * scale for x in (r.value, r.ci_low, r.ci_high))
+        y = y_of[r.source]
+        if not np.isfinite(v):
+            if n:
+                ax.text(0.02, y, f"no value (n={int(r.n)})", transform=ax.get_yaxis_transform(), fontsize=8,
+                        va="center", color=MUTED)  # fmt: skip
+            continue
+        color = GT_COLOR if r.source == GROUND_TRUTH else OTHER_COLOR
+        err = None if np.isnan(lo) or np.isnan(hi) else [[max(v - lo, 0)], [max(hi - v, 0)]]
+        ax.errorbar(v, y, xerr=err, fmt="s" if hollow else "o", ms=5 if hollow else 5.5, color=color,
+                    mfc="white" if hollow else color, mew=1.3, ecolor=color if hollow else "black", capsize=3,
+                    lw=1, zorder=3)  # fmt: skip
+        if n:
+            ax.annotate(f"n={int(r.n)}", (v, y), textcoords="offset points", xytext=(0, 4.5), fontsize=8,
+                        ha="center", va="bottom", color=MUTED, zorder=4,
+                        bbox={"boxstyle": "square,pad=0.05", "fc": "white", "ec": "none", "alpha": 0.8})  # fmt: skip
+
+
+def _interval_panel(ax, part: pd.DataFrame, sources: list[str], info: tables.MetricInfo, others: list[str],
+                    wrap: int) -> None:  # fmt: skip
+    """One metric per source in its display scale: evalkit's value with its interval (a filled dot)
+    and, a little below it, each other protocol's (a hollow square); the metric's reference line."""
+    import textwrap
+
+    from matplotlib.ticker import MaxNLocator
+
+    y_of = {s: float(len(sources) - 1 - i) for i, s in enumerate(sources)}
+    step = 0.36 / max(len(others), 1) if others else 0.0
+    _dots(ax, part[part["protocol"] == "evalkit"], {s: y + step / 2 for s, y in y_of.items()}, info.scale,
+          hollow=False, n=True)  # fmt: skip
+    for k, p in enumerate(others):
+        below = {s: y + step / 2 - step * (k + 1) for s, y in y_of.items()}
+        _dots(ax, part[part["protocol"] == p], below, info.scale, hollow=True, n=False)
+    if info.reference is not None:
+        ax.axvline(info.reference * info.scale, color=GT_COLOR, ls="--", lw=1, zorder=1)
+    ax.set_title(info.heading)
+    ax.set_xlabel("\n".join(textwrap.wrap(_axis_text(part, info), wrap)))
+    ax.xaxis.set_major_locator(MaxNLocator(nbins=4))
+    ax.margins(x=0.12)
+    ax.set_ylim(-0.6, len(sources) - 0.35)
     ax.grid(axis="x", alpha=0.3)
 
 
-def fid_kid_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path, gt_label: str = "ground truth, resampled"
-                  ) -> dict[str, str]:  # fmt: skip
-    """FID, FID excess, FID∞ (each where computed) and KID of each source against the ground truth,
-    with intervals."""
-    panels = [("fid", "FID vs ground truth (80 % bootstrap spread; lower is better)"),
-              ("fid_excess", "FID excess over two samples of one distribution (80 % permutation range)"),
-              ("fid_inf", "FID∞ vs ground truth (1/n bias removed; 80 % half-sample interval)"),
-              ("kid", "KID vs ground truth (mean ± sd over subsets)")]  # fmt: skip
-    panels = [(m, x) for m, x in panels if (metrics["metric"] == m).any()]
-    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 0.42 * len(order) + 1.6), sharey=False,
-                             squeeze=False)  # fmt: skip
-    for i, (ax, (m, xlabel)) in enumerate(zip(axes[0], panels, strict=True)):
-        _interval_panel(ax, metrics[metrics["metric"] == m], order, xlabel, zero=0.0, gt_label=gt_label)
-        if i:
-            ax.set_yticklabels([])
-    fig.tight_layout()
-    return _save(fig, out_dir, "fid_kid")
+def _legend_text(rows: pd.DataFrame, protocol: str) -> str:
+    """What a protocol's markers show, from its rows' interval texts."""
+    said = list(dict.fromkeys(x for x in rows.loc[(rows["protocol"] == protocol)
+                                                  & (rows["source"] != GROUND_TRUTH), "interval"] if x))  # fmt: skip
+    title = tables.PROTOCOL_TITLES.get(protocol, f"{protocol} protocol")
+    if protocol == "evalkit":
+        if said and all(x.startswith("80%") or x.startswith("80 %") for x in said):
+            return "evalkit: 80 % interval"
+        return "evalkit: the interval under each panel"
+    return f"{title}: {' / '.join(said)}" if said else title
 
 
-def sca_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path) -> dict[str, str]:
-    """Scene classification accuracy per source; 50 % is indistinguishable from the ground truth."""
-    part = metrics[metrics["metric"] == "sca"]
-    fig, ax = plt.subplots(figsize=(6.4, 0.42 * max(len(part), 1) + 1.4))
-    _interval_panel(ax, part, order, "scene classification accuracy (80 % t interval over folds)", zero=0.5)
-    ax.set_xlim(0.3, 1.02)
-    ax.text(0.5, 1.0, "50 %: indistinguishable", transform=ax.get_xaxis_transform(), ha="center", va="bottom",
-            fontsize=7, color=GT_COLOR)  # fmt: skip
-    return _save(fig, out_dir, "sca")
+def metric_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path, group: str, gt_label: str = GROUND_TRUTH,
+                 infos: tables.Infos | None = None) -> dict[str, str] | None:  # fmt: skip
+    """One chart of a figure group (``distribution``, ``sca``, ``plausibility``): a panel per metric
+    of the group in ``metrics`` (labels, direction, scale and reference line from each metric's
+    class), at most three panels a row, 7 inches wide at most with 8-point text or larger.
+    ATISS-protocol rows are drawn beside evalkit's (hollow) with a legend saying which is which.
+    Written as ``<group>.png``/``.pdf``; None when no metric of ``metrics`` is in the group.
+    ``infos``: :func:`reports.tables.metric_infos`, found here when not given."""
+    infos = tables.metric_infos(metrics) if infos is None else infos
+    panels = chart_metrics(metrics, group, infos)
+    if not panels:
+        return None
+    rows = metrics[metrics["metric"].isin(panels)]
+    present = set(rows["source"])
+    sources = [s for s in order if s in present] + sorted(present - set(order))
+    others = [p for p in tables.protocols(rows) if p != "evalkit"]
+    cols = min(PANELS_A_ROW, len(panels))
+    lines = math.ceil(len(panels) / cols)
+    width = min(PRINT_WIDTH, 2.4 + 2.3 * cols)
+    wrap = int(15 * (width - 1.6) / cols)  # characters of 8-point text a panel's width holds
+    texts = [_axis_text(rows[rows["metric"] == m], infos[m]) for m in panels]
+    label_lines = max(math.ceil(len(t) / wrap) for t in texts) if any(texts) else 0
+    height = lines * ((0.3 + 0.12 * len(others)) * len(sources) + 0.75 + 0.14 * label_lines) + 0.3 * bool(others)
+    with plt.rc_context(CHART_FONTS):
+        fig, axes = plt.subplots(lines, cols, figsize=(width, height), sharey=True, squeeze=False,
+                                 layout="constrained")  # fmt: skip
+        for ax, m in zip(axes.flat, panels, strict=False):
+            _interval_panel(ax, rows[rows["metric"] == m], sources, infos[m], others, wrap)
+        for ax in axes.flat[len(panels):]:
+            ax.set_visible(False)
+        y = np.arange(len(sources))[::-1]
+        axes[0, 0].set_yticks(y, [gt_label if s == GROUND_TRUTH else s for s in sources])
+        if others:
+            from matplotlib.lines import Line2D
 
-
-def plausibility_chart(metrics: pd.DataFrame, order: list[str], out_dir: Path) -> dict[str, str]:
-    """Navigability, openings blocked and out-of-bounds share per source (80 % intervals)."""
-    names = [("navigability", "navigability (share of free floor reachable; higher is better)"),
-             ("opening_clearance", "share of door swings / window fronts blocked (lower is better)"),
-             ("out_of_bounds", "share of footprint out of bounds (lower is better)")]  # fmt: skip
-    fig, axes = plt.subplots(1, 3, figsize=(13, 0.42 * len(order) + 1.6))
-    for i, (ax, (m, label)) in enumerate(zip(axes, names, strict=True)):
-        _interval_panel(ax, metrics[metrics["metric"] == m], order, label)
-        if i:
-            ax.set_yticklabels([])
-    fig.tight_layout()
-    return _save(fig, out_dir, "plausibility")
+            handles = [Line2D([], [], marker="o", ls="none", color=OTHER_COLOR, ms=5.5,
+                              label=_legend_text(rows, "evalkit"))]  # fmt: skip
+            handles += [Line2D([], [], marker="s", ls="none", color=OTHER_COLOR, mfc="white", mew=1.3, ms=5,
+                               label=_legend_text(rows, p)) for p in others]  # fmt: skip
+            fig.legend(handles=handles, loc="outside upper center", ncols=min(len(handles), 2), frameon=False)
+        return _save(fig, out_dir, group)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -228,35 +229,275 @@ def rel(run: RunFolder, path: Path) -> str:
     return str(Path(path).relative_to(run.root))
 
 
-METRIC_LABELS = {"fid": "FID", "fid_excess": "FID excess", "fid_inf": "FID∞", "kid": "KID", "sca": "SCA",
-                 "ckl": "category KL",
-                 "navigability": "navigability",
-                 "access_reachable": "every access side reachable", "opening_clearance": "openings blocked",
-                 "out_of_bounds": "footprint out of bounds"}  # fmt: skip
+# ------------------------------------------------------------------------------------------ metrics
+
+PROTOCOL_TITLES = {"evalkit": "evalkit", "atiss": "ATISS protocol"}
+
+
+@dataclass(frozen=True)
+class MetricInfo:
+    """How the report shows one metric of ``metrics.csv``, from its class
+    (:class:`evalkit.metrics.base.Metric`). A metric whose class cannot be found here (a plug-in not
+    installed where the report is built) keeps its name as its label, no direction and no chart."""
+
+    name: str
+    label: str
+    better: str = ""  # "lower", "higher", "target", or "" when not known
+    target: float | None = None
+    figure: str | None = None
+    scale: float = 1.0
+    scale_label: str = ""
+    reference: float | None = None
+    describe: str = ""
+    known: bool = False
+
+    @property
+    def shown(self) -> str:
+        """The label with its display scale: ``KID ×10³``."""
+        if self.scale == 1:
+            return self.label
+        return self.scale_label or f"{self.label} {scale_text(self.scale)}"
+
+    @property
+    def arrow(self) -> str:
+        """↓ (lower is better), ↑ (higher) or →target (best at its target, e.g. →50 %)."""
+        if self.better == "target":
+            return f"→{target_text(self.target)}" if self.target is not None else "→"
+        return {"lower": "↓", "higher": "↑"}.get(self.better, "")
+
+    @property
+    def direction(self) -> str:
+        if self.better == "target":
+            return f"best at {target_text(self.target)}" if self.target is not None else "best at its target"
+        return {"lower": "lower is better", "higher": "higher is better"}.get(self.better, "")
+
+    @property
+    def heading(self) -> str:
+        """The table's column heading: ``KID ×10³ ↓``, ``scene classification accuracy →50 %``."""
+        return f"{self.shown} {self.arrow}".strip()
+
+
+def scale_text(scale: float) -> str:
+    """``×10³`` for 1000, ``×10⁻²`` for 0.01, ``×2.5`` otherwise."""
+    k = math.log10(scale) if scale > 0 else math.nan
+    if math.isfinite(k) and abs(k - round(k)) < 1e-9:
+        sup = str(round(k)).translate(str.maketrans("-0123456789", "⁻⁰¹²³⁴⁵⁶⁷⁸⁹"))
+        return f"×10{sup}"
+    return f"×{scale:g}"
+
+
+def target_text(t: float | None) -> str:
+    """A target as the report says it: a share in (0, 1) in per cent (``50 %``), else the number."""
+    if t is None:
+        return ""
+    return f"{t * 100:g} %" if 0 < t < 1 else f"{t:g}"
+
+
+def _class_text(cls: type, attr: str) -> str:
+    """A text attribute of a metric class; one given as a property is read from an instance."""
+    v = getattr(cls, attr, "")
+    if isinstance(v, str):
+        return v
+    try:
+        v = getattr(cls(), attr, "")
+    except Exception:  # noqa: BLE001 - a plug-in's constructor: the report goes on without its sentence
+        return ""
+    return v if isinstance(v, str) else ""
+
+
+def run_metric_classes(cfg: Mapping) -> dict[str, type]:
+    """The metric classes a run's ``[metrics] metrics`` names as ``module:Class``, by the name their
+    rows have in metrics.csv (a class found by its name needs no entry here); those that no longer
+    load are left out, and their rows are shown by name."""
+    from evalkit.metrics import base
+
+    section = cfg.get("metrics", {}) if isinstance(cfg, Mapping) else {}
+    chosen = section.get("metrics") if isinstance(section, Mapping) else None
+    found: dict[str, type] = {}
+    for entry in chosen if isinstance(chosen, list) else []:
+        if isinstance(entry, str) and ":" in entry:
+            try:
+                cls = base.resolve(entry)
+            except EvalkitError:
+                continue
+            found[cls.name] = cls
+    return found
+
+
+def metric_info(name: str, classes: Mapping[str, type] | None = None) -> MetricInfo:
+    """How the report shows the metric ``name``, read from its class: ``classes[name]``
+    (:func:`run_metric_classes`) or :func:`evalkit.metrics.base.resolve`; a metric that does not
+    resolve is shown by its name, in the table only."""
+    from evalkit.metrics import base
+
+    cls = (classes or {}).get(name)
+    if cls is None or base.check_metric(cls):
+        try:
+            cls = base.resolve(name)
+        except EvalkitError:
+            return MetricInfo(name=name, label=name)
+    target = cls.target if cls.target is not None else (cls.reference if cls.better == "target" else None)
+    return MetricInfo(name=name, label=_class_text(cls, "label") or name, better=cls.better,
+                      target=None if target is None else float(target), figure=cls.figure,
+                      scale=float(cls.scale or 1.0), scale_label=cls.scale_label or "",
+                      reference=None if cls.reference is None else float(cls.reference),
+                      describe=_class_text(cls, "describe"), known=True)  # fmt: skip
+
+
+Infos = dict[str, MetricInfo]
+
+
+def metric_infos(metrics: pd.DataFrame, classes: Mapping[str, type] | None = None) -> Infos:
+    """:func:`metric_info` of every metric of ``metrics``, in the order metrics.csv gives them."""
+    return {m: metric_info(m, classes) for m in dict.fromkeys(metrics["metric"])}
+
+
+METRICS_OPTIONAL = {"protocol": "evalkit", "method": "", "interval": ""}
+"""The columns newer metrics.csv files have, with the value an older file's rows take."""
 
 
 def read_metrics(run: RunFolder) -> pd.DataFrame | None:
-    """``metrics.csv`` (long format) if the run has one."""
+    """``metrics.csv`` (long format, :data:`evalkit.metrics.base.COLUMNS`) if the run has one; a file
+    written before the ``protocol``, ``method`` and ``interval`` columns reads as evalkit's rows."""
     path = run.root / "metrics.csv"
     if not path.exists():
         return None
     kinds = {"source": "text", "metric": "text", "value": "float?", "ci_low": "float?", "ci_high": "float?",
              "n": "int"}  # fmt: skip
-    return read_table(path, kinds, hint=f"written by `evalkit metrics {run.root}`")
+    try:
+        header = pd.read_csv(path, nrows=0).columns
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError):
+        header = []  # read_table names the problem
+    kinds.update({c: "text?" for c in METRICS_OPTIONAL if c in header})
+    df = read_table(path, kinds, hint=f"written by `evalkit metrics {run.root}`")
+    for col, default in METRICS_OPTIONAL.items():
+        if col not in df:
+            df[col] = default
+        df[col] = df[col].astype(str).str.strip()
+    df.loc[df["protocol"] == "", "protocol"] = "evalkit"
+    return df
 
 
-def metrics_by_source(metrics: pd.DataFrame) -> pd.DataFrame:
-    """One row per source, one column per metric: ``value [ci_low, ci_high] (n)`` as text, in the
-    order metrics.csv gives them."""
-    cells: dict[str, dict[str, str]] = {}
-    for r in metrics.itertuples(index=False):
-        ci = "" if math.isnan(r.ci_low) else f" [{_num(r.ci_low)}, {_num(r.ci_high)}]"
-        cells.setdefault(r.source, {})[METRIC_LABELS.get(r.metric, r.metric)] = f"{_num(r.value)}{ci} ({r.n})"
-    cols = list(dict.fromkeys(METRIC_LABELS.get(m, m) for m in metrics["metric"]))
-    return pd.DataFrame([{"source": s, **{c: cells[s].get(c, "") for c in cols}} for s in _order(cells)])
+def protocols(metrics: pd.DataFrame) -> list[str]:
+    """The protocols of ``metrics``: evalkit's first, then the others as metrics.csv gives them."""
+    found = list(dict.fromkeys(metrics["protocol"]))
+    return sorted(found, key=lambda p: p != "evalkit")
 
 
-def _num(v: float) -> str:
-    if math.isnan(v):
+def decimals(values) -> int:
+    """Decimals that show a metric's values in fixed notation: three significant digits of the
+    largest magnitude, two of the smallest non-zero one (at most two decimals more)."""
+    v = np.abs(np.asarray(values, dtype=float))
+    v = v[np.isfinite(v) & (v > 0)]
+    if not len(v):
+        return 0
+    most = 2 - math.floor(math.log10(v.max()))
+    least = 1 - math.floor(math.log10(v.min()))
+    return int(min(max(most, least, 0), max(most, 0) + 2))
+
+
+def fixed(v: float, places: int) -> str:
+    """``v`` in fixed notation with ``places`` decimals (never e-notation, never ``-0``)."""
+    if v is None or pd.isna(v):
         return "–"
-    return f"{v:.3g}" if abs(v) >= 0.01 or v == 0 else f"{v:.2e}"
+    if math.isinf(v):
+        return "∞" if v > 0 else "-∞"
+    text = f"{v:.{places}f}"
+    return text.lstrip("-") if float(text) == 0 else text
+
+
+def _places(metrics: pd.DataFrame, infos: dict[str, MetricInfo]) -> dict[str, int]:
+    """Decimals per metric, from the magnitude of its values (every protocol's) as shown."""
+    return {m: decimals(metrics.loc[metrics["metric"] == m, "value"].to_numpy(float) * info.scale)
+            for m, info in infos.items()}  # fmt: skip
+
+
+def metrics_by_source(metrics: pd.DataFrame, protocol: str = "evalkit", infos: Infos | None = None) -> pd.DataFrame:
+    """One row per source, one column per metric (headed by its label, direction and scale), the
+    rows of one protocol as text in each metric's display scale: evalkit's
+    ``value [ci_low, ci_high] (n)``, another protocol's ``mean ± sd (n)``. Metrics in the order
+    metrics.csv gives them; decimals per metric from the magnitude of its values. ``infos``:
+    :func:`metric_infos`, found here when not given."""
+    infos = metric_infos(metrics) if infos is None else infos
+    places = _places(metrics, infos)
+    part = metrics[metrics["protocol"] == protocol]
+    headings = _headings(infos, part)
+    cells: dict[str, dict[str, str]] = {}
+    for r in part.itertuples(index=False):
+        info, d = infos[r.metric], places[r.metric]
+        v, lo, hi = (float(x) * info.scale for x in (r.value, r.ci_low, r.ci_high))
+        if math.isnan(lo) or math.isnan(hi):
+            spread = ""
+        elif protocol == "evalkit":
+            spread = f" [{fixed(lo, d)}, {fixed(hi, d)}]"
+        else:
+            spread = f" ± {fixed((hi - lo) / 2, d)}"
+        cells.setdefault(r.source, {})[headings[r.metric]] = f"{fixed(v, d)}{spread} ({int(r.n)})"
+    cols = list(headings.values())
+    return pd.DataFrame([{"source": s, **{c: cells[s].get(c, "") for c in cols}} for s in _order(cells)],
+                        columns=["source", *cols])  # fmt: skip
+
+
+def _headings(infos: dict[str, MetricInfo], part: pd.DataFrame) -> dict[str, str]:
+    """Each metric of ``part``'s column heading; two metrics of one label keep their names beside it."""
+    present = [m for m in infos if (part["metric"] == m).any()]
+    count = Counter(infos[m].heading for m in present)
+    return {m: infos[m].heading if count[infos[m].heading] == 1 else f"{infos[m].heading} ({m})" for m in present}
+
+
+def metrics_raw_by_source(metrics: pd.DataFrame, protocol: str = "evalkit") -> pd.DataFrame:
+    """The numbers of :func:`metrics_by_source` as metrics.csv has them (raw, KID unscaled): one row
+    per source, ``<metric>``, ``<metric>_ci_low``, ``<metric>_ci_high`` and ``<metric>_n`` columns."""
+    part = metrics[metrics["protocol"] == protocol]
+    names = list(dict.fromkeys(part["metric"]))
+    rows: dict[str, dict] = {}
+    for r in part.itertuples(index=False):
+        rows.setdefault(r.source, {}).update({r.metric: r.value, f"{r.metric}_ci_low": r.ci_low,
+                                              f"{r.metric}_ci_high": r.ci_high, f"{r.metric}_n": int(r.n)})
+    cols = [c for m in names for c in (m, f"{m}_ci_low", f"{m}_ci_high", f"{m}_n")]
+    out = pd.DataFrame([{"source": s, **rows[s]} for s in _order(rows)], columns=["source", *cols])
+    return out.astype({f"{m}_n": "Int64" for m in names})
+
+
+def interval_texts(metrics: pd.DataFrame, metric: str, protocol: str = "evalkit") -> tuple[list[str], list[str]]:
+    """What ``ci_low``..``ci_high`` is for one metric and protocol: the generated sources' interval
+    texts and the ground truth's where they differ (each empty where metrics.csv says nothing)."""
+    part = metrics[(metrics["metric"] == metric) & (metrics["protocol"] == protocol)]
+    gen = list(dict.fromkeys(x for x in part.loc[part["source"] != GROUND_TRUTH, "interval"] if x))
+    gt = [x for x in dict.fromkeys(part.loc[part["source"] == GROUND_TRUTH, "interval"]) if x and x not in gen]
+    return gen, gt
+
+
+def table_title(protocol: str) -> str:
+    """The heading of one protocol's metrics table, with what its cells are."""
+    shape = "value [interval] (n)" if protocol == "evalkit" else "mean ± sd (n)"
+    return f"{PROTOCOL_TITLES.get(protocol, f'{protocol} protocol')}: {shape}"
+
+
+def interval_note(metrics: pd.DataFrame, protocol: str = "evalkit", infos: Infos | None = None) -> str:
+    """The note under a metrics table: what each metric's interval is, as metrics.csv says."""
+    said = []
+    for m, info in (metric_infos(metrics) if infos is None else infos).items():
+        gen, gt = interval_texts(metrics, m, protocol)
+        if gen or gt:
+            text = "; ".join(gen) + (f" (ground truth: {'; '.join(gt)})" if gt else "")
+            said.append(f"{info.shown}: {text.strip()}")
+    return f"intervals: {' · '.join(said)}" if said else ""
+
+
+def ground_truth_kind(metrics: pd.DataFrame, metric: str, resampled: bool, info: MetricInfo | None = None
+                      ) -> str | None:  # fmt: skip
+    """What a metric's ground-truth row compares: ``"halves"`` (two halves of its floor plans, as
+    its interval says), ``"resampled"`` (a distribution metric against the ground truth resampled),
+    ``"own"`` (the ground truth's own value), ``"unknown"`` (a metric whose class is not found), or
+    None without a ground-truth row."""
+    part = metrics[(metrics["metric"] == metric) & (metrics["source"] == GROUND_TRUTH)
+                   & (metrics["protocol"] == "evalkit")]  # fmt: skip
+    if not len(part):
+        return None
+    if part["interval"].str.contains("halving").any():
+        return "halves"
+    info = metric_info(metric) if info is None else info
+    if info.figure == "distribution":
+        return "resampled" if resampled else "halves"
+    return "own" if info.known else "unknown"

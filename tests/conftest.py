@@ -25,6 +25,20 @@ def batch64(*layouts: Layout):
 L_SHAPE = FloorPlan(((0, 0), (4, 0), (4, 2), (2, 2), (2, 4), (0, 4)))
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _user_cache(tmp_path_factory):
+    """Networks converted for OpenVINO go to a cache of the session's, not the user's."""
+    import os
+
+    old = os.environ.get("XDG_CACHE_HOME")
+    os.environ["XDG_CACHE_HOME"] = str(tmp_path_factory.mktemp("user-cache"))
+    yield
+    if old is None:
+        os.environ.pop("XDG_CACHE_HOME", None)
+    else:
+        os.environ["XDG_CACHE_HOME"] = old
+
+
 @pytest.fixture
 def l_shape() -> FloorPlan:
     return L_SHAPE

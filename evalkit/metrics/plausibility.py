@@ -1,4 +1,5 @@
-"""Geometric plausibility of each layout, batched: navigability, opening clearance, out-of-bounds.
+"""Geometric plausibility of each layout, batched: navigability, opening clearance, out-of-bounds, and
+the scores colliding or ejected furniture cannot inflate (valid_navigable, reachable).
 
 Every layout of a batch is rasterised at once on a grid of ``cell`` metres over its floor plan's
 bounds (padded to the batch's largest grid), as torch tensors (the GPU where present):
@@ -21,6 +22,31 @@ bounds (padded to the batch's largest grid), as torch tensors (the GPU where pre
 - **out_of_bounds**: the share of the furniture footprint area outside the floor plan (exact
   polygon clipping, :func:`evalkit.geometry.box_outside_area`).
 
+Navigability rewards furniture piled on other furniture or pushed out of the room, since either
+frees floor. Two values such furniture cannot raise:
+
+- **valid_navigable** (1 or 0; NaN without a door, where navigability is undefined): 1 when the
+  layout passes the comparison-set filter's intersection rule (:func:`evalkit.collisions.check`:
+  no pair of objects overlapping by more than ``collision_threshold``, 0.2, of the smaller
+  footprint, its exempt pairs aside: a tv on its stand, a chair under a desk, a chandelier over
+  anything), every object lies at least ``min_inside`` (:data:`evalkit.collisions.MIN_INSIDE`,
+  0.8) of its footprint inside the floor plan (:func:`evalkit.collisions.inside_fraction`, the
+  generator's and the filter's tolerance), and ``access_reachable`` is 1. The first two look at
+  every object but doors and windows, as the filter does, supported ones and chandeliers among
+  them.
+- **reachable**: the share of a layout's furniture (the denominator ``objects``: what a person
+  walks into, as for navigability and ``access_reachable``; a tv, a computer or a table lamp is
+  reached through what it stands on and a chandelier hangs, so they do not count) that a person
+  can reach: an object that neither breaks the intersection rule (a member of any offending pair,
+  whatever the other member) nor lies less than ``min_inside`` inside the floor plan, and whose
+  access side has a door-connected free cell, by the ``access_reachable`` rule (a tucked seat from
+  behind, a work surface through a reachable seat in its front). An object without an access side
+  (none of today's furniture categories; every one has an interaction region) needs a
+  door-connected free cell within ``person_radius + cell`` of its footprint instead. Each layout
+  also gives the counts ``objects`` and ``reachable_objects``, so that a source's share of all its
+  generated objects pools them (``reachable`` is NaN without a door, as ``reachable_objects`` is,
+  or without furniture; ``objects`` is always the count).
+
 Furniture here is every object but doors, windows, objects standing on others (tv, computer,
 table lamp) and chandeliers: what a person walks into. The room side of an opening is the side of
 its wall where the floor is.
@@ -36,11 +62,11 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from evalkit import ergonomics, geometry
+from evalkit import collisions, ergonomics, geometry
 from evalkit.layout import CATEGORY_ID, Layout, LayoutBatch, role_table, to_batch
 
 COLUMNS = ("navigability", "access_reachable", "door_blocked", "window_blocked", "opening_clearance",
-           "out_of_bounds")  # fmt: skip
+           "out_of_bounds", "valid_navigable", "reachable", "objects", "reachable_objects")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -48,6 +74,8 @@ class PlausibilityConfig:
     person_radius: float = 0.2  # metres by which furniture grows for navigability
     cell: float = 0.1  # raster cell, metres (a person is 4 cells across)
     window_depth: float = 0.5  # floor in front of a window that should stay clear, metres
+    collision_threshold: float = collisions.THRESHOLD  # overlap share of the smaller footprint that collides
+    min_inside: float = collisions.MIN_INSIDE  # share of a footprint that must lie inside the floor plan
 
 
 def obstacle_mask(batch: LayoutBatch) -> torch.Tensor:
@@ -203,9 +231,38 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     hit = torch.zeros(B, Ko * 2 + 1, dtype=torch.bool, device=hit_r.device)  # a spare slot for the padding
     hit.scatter_(1, torch.where(rv, ri, Ko * 2), hit_r)
     hit = hit[:, : Ko * 2].reshape(B, Ko, 2)
-    ok = (hit & needs).any(-1) | ~needs.any(-1)
-    ok = ok | (served & ok[:, None, :]).any(-1)  # a work surface its reachable seat serves
-    access = torch.where(has_door, ok.all(-1).to(dt), torch.full((B,), float("nan"), dtype=dt, device=ok.device))
+    own = (hit & needs).any(-1) | ~needs.any(-1)
+    ok = own | (served & own[:, None, :]).any(-1)  # a work surface its reachable seat serves
+    nan = torch.full((B,), float("nan"), dtype=dt, device=ok.device)
+    access = torch.where(has_door, ok.all(-1).to(dt), nan)
+
+    # the comparison-set filter's rule: members of an offending pair, objects mostly outside the plan
+    rep = collisions.check(batch, cfg.collision_threshold)
+    bad = rep.outside(cfg.min_inside)  # (B, N)
+    bad[rep.pairs[:, 0], rep.pairs[:, 1]] = True
+    bad[rep.pairs[:, 0], rep.pairs[:, 2]] = True
+    valid = torch.where(has_door, (~bad.any(1) & ok.all(-1)).to(dt), nan)
+    # each piece of furniture: in place, and its access side (or, without one, the floor around it) reached
+    bad_o = _take(bad, oi) & ov  # (B, Ko)
+    sideless = ov & ~needs.any(-1)
+    own = own & ~sideless
+    if sideless.any():  # no category today: only then is the ring around footprints rasterised
+        si, sv = ergonomics.members_first(sideless)
+        sb = _take(ob, si)
+        sx, sy = _local(pts, sb)  # (B, P, Ks)
+        ex = sx.abs_().sub_(sb[:, None, :, 2] / 2).clamp_min_(0)
+        ey = sy.abs_().sub_(sb[:, None, :, 3] / 2).clamp_min_(0)
+        ring = ex.mul_(ex).add_(ey.mul_(ey)) <= (cfg.person_radius + cfg.cell) ** 2
+        del sx, sy, ex, ey
+        near = (ring & reachable[..., None]).any(1) & sv  # (B, Ks)
+        spare = torch.zeros(B, Ko + 1, dtype=torch.bool, device=near.device)
+        spare.scatter_(1, torch.where(sv, si, Ko), near)
+        own = own | spare[:, :Ko]
+    own = own & ~bad_o
+    fine = (own | (served & own[:, None, :]).any(-1)) & ~bad_o & ov
+    n_obj = ov.sum(1).to(dt)
+    n_fine = torch.where(has_door, fine.sum(1).to(dt), nan)
+    reach_share = torch.where(n_obj > 0, n_fine / n_obj.clamp_min(1), nan)
 
     # out of bounds: exact areas
     furn = batch.mask & ~role_table("opening", cat.device)[cat]
@@ -215,7 +272,8 @@ def evaluate_batch(batch: LayoutBatch, cfg: PlausibilityConfig = PlausibilityCon
     oob = torch.where(total > 0, outside.sum(1) / total.clamp_min(1e-12), torch.zeros_like(total))
     return {"navigability": nav, "access_reachable": access, "door_blocked": mean_over(door & opening),
             "window_blocked": mean_over(window & opening), "opening_clearance": mean_over(opening),
-            "out_of_bounds": oob}  # fmt: skip
+            "out_of_bounds": oob, "valid_navigable": valid, "reachable": reach_share, "objects": n_obj,
+            "reachable_objects": n_fine}  # fmt: skip
 
 
 def evaluate(layouts: Sequence[Layout], cfg: PlausibilityConfig = PlausibilityConfig(), *,

@@ -6,6 +6,12 @@ and windows. The colours and the framing are the report's plans' (:mod:`evalkit.
 colour and outline, the category palette, objects on top of others drawn last and lighter, and a
 view of the floor plan's bounds with 0.6 m around them (square: the longer side fills the image).
 The framing depends on the floor plan only, so every source of a floor plan is drawn alike.
+
+A fixed window (``window=``, a half side in metres) frames every room alike instead, as ATISS's
+top-down renders do: the square ``[c - window, c + window]²`` around the centre ``c`` of the floor
+plan's bounding box (ATISS centres a room at its floor mesh's bounding-box centre), at the same
+metres per pixel for every room; whatever lies outside is cut off at the image's edge.
+:data:`ATISS_WINDOWS` holds ATISS's half sides per room type (:mod:`evalkit.metrics.protocol`).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ from collections.abc import Sequence
 import numpy as np
 from PIL import Image, ImageDraw
 
+from evalkit.errors import EvalkitError
 from evalkit.layout import CATEGORIES, CATEGORY_ID, Layout
 from evalkit.plot import CATEGORY_COLORS
 
@@ -24,6 +31,8 @@ WALL = (0x33, 0x33, 0x33)
 TICK = (0x11, 0x11, 0x11)
 BACKGROUND = (255, 255, 255)
 ABOVE = frozenset({"television", "computer", "indoor_lamp", "chandelier"})  # drawn last, as in plot.py
+# ATISS's orthographic half sides (metres): 3.1 by default, 6.2 for living and dining rooms
+ATISS_WINDOWS: dict[str, float] = {"bedroom": 3.1, "livingroom": 6.2, "diningroom": 6.2, "library": 3.1}
 
 
 def _blend(color: tuple[float, float, float], alpha: float) -> tuple[int, int, int]:
@@ -38,11 +47,14 @@ PALETTE[[_BACKGROUND, _FLOOR, _WALL, _TICK]] = [BACKGROUND, FLOOR, WALL, TICK]
 PALETTE[_FIRST_CATEGORY : _FIRST_CATEGORY + len(CATEGORIES)] = [FILL[c] for c in CATEGORIES]
 
 
-def frame(layout: Layout) -> tuple[float, float, float]:
-    """``(x0, y_top, side)``: the square of the floor plane an image shows (metres)."""
+def frame(layout: Layout, window: float | None = None) -> tuple[float, float, float]:
+    """``(x0, y_top, side)``: the square of the floor plane an image shows (metres), centred on the
+    floor plan's bounding box: fitted to the floor plan (``window=None``) or ``2 * window`` wide."""
     xmin, ymin, xmax, ymax = layout.floor_plan.bounds
-    side = max(xmax - xmin, ymax - ymin) + 2 * PAD
     cx, cy = (xmin + xmax) / 2, (ymin + ymax) / 2
+    if window is not None:
+        return cx - window, cy + window, 2 * window
+    side = max(xmax - xmin, ymax - ymin) + 2 * PAD
     return cx - side / 2, cy + side / 2, side
 
 
@@ -57,9 +69,9 @@ def _corners(objs: np.ndarray) -> np.ndarray:
     return np.stack([x, y], -1)[:, None] + sw * lat[:, None] + sd * fac[:, None]
 
 
-def draw(layout: Layout, size: int = 256) -> np.ndarray:
-    """One layout as a ``(size, size, 3)`` uint8 RGB image."""
-    return colorize(draw_indices([layout], size))[0]
+def draw(layout: Layout, size: int = 256, *, window: float | None = None) -> np.ndarray:
+    """One layout as a ``(size, size, 3)`` uint8 RGB image (``window``: as :func:`draw_indices`)."""
+    return colorize(draw_indices([layout], size, window=window))[0]
 
 
 def colorize(index: np.ndarray) -> np.ndarray:
@@ -67,12 +79,18 @@ def colorize(index: np.ndarray) -> np.ndarray:
     return PALETTE[index]
 
 
-def draw_indices(layouts: Sequence[Layout], size: int = 256) -> np.ndarray:
+def draw_indices(layouts: Sequence[Layout], size: int = 256, *, window: float | None = None) -> np.ndarray:
     """``(B, size, size)`` uint8 palette indices (:data:`PALETTE`; :func:`colorize` gives RGB).
-    Every coordinate of the batch is transformed in one numpy pass; only PIL's fills are per object."""
+
+    ``window`` (metres, > 0): every image shows ``[c - window, c + window]²`` around its floor
+    plan's bounding-box centre ``c``, clipped at the edges; ``None`` fits each image to its floor
+    plan (:func:`frame`). Every coordinate of the batch is transformed in one numpy pass; only PIL's
+    fills are per object."""
+    if window is not None and not (np.isfinite(window) and window > 0):
+        raise EvalkitError(f"the top-down window is a half side in metres > 0, got {window!r}")
     if not layouts:
         return np.empty((0, size, size), dtype=np.uint8)
-    frames = np.array([frame(lay) for lay in layouts])  # (B, 3)
+    frames = np.array([frame(lay, window) for lay in layouts])  # (B, 3)
     k = size / frames[:, 2]
     counts = [len(lay.objects) for lay in layouts]
     owner = np.repeat(np.arange(len(layouts)), counts)

@@ -13,7 +13,7 @@ import torch
 from evalkit.cli import main
 from evalkit.datasets import synthetic
 from evalkit.layout import write_layouts
-from evalkit.metrics import DEFAULT_METRICS
+from evalkit.metrics.base import defaults
 from evalkit.run import RunFolder, layout_id
 
 
@@ -62,8 +62,13 @@ def test_every_metric_for_every_source_with_intervals_and_a_resume(tmp_path, net
     run = make_run(tmp_path / "run", net)
     assert main(["metrics", str(run.root)]) == 0
     table = pd.read_csv(run.root / "metrics.csv")
-    assert list(table.columns) == ["source", "metric", "value", "ci_low", "ci_high", "n"]
-    for metric in DEFAULT_METRICS:
+    assert list(table.columns) == ["source", "metric", "value", "ci_low", "ci_high", "n", "protocol", "method",
+                                   "interval"]  # fmt: skip
+    assert set(table["protocol"]) == {"evalkit"} and table["interval"].notna().all()
+    fid_family = table[table["metric"].isin(["fid", "fid_excess", "kid"])]
+    assert set(fid_family["method"]) == {"clean-fid clean"}  # the field's mode, by default
+    assert set(table.loc[table["metric"] == "sca", "method"]) == {"small CNN from scratch"}
+    for metric in defaults():
         sources = set(table.loc[table["metric"] == metric, "source"])
         assert sources == ({"other"} if metric == "sca" else {"ground-truth", "other"}), metric
     for r in table.itertuples():
@@ -83,10 +88,39 @@ def test_every_metric_for_every_source_with_intervals_and_a_resume(tmp_path, net
     stamp = {p: p.stat().st_mtime_ns for p in (run.root / "metrics").rglob("*") if p.is_file()}
     assert main(["metrics", str(run.root)]) == 0
     out = capsys.readouterr().out
-    assert "(0 new images)" in out and "inception:" not in out and "sca other" not in out
+    assert "(0 new images, 0 embedded)" in out and "images to embed" not in out and "sca other" not in out
     for p in (run.root / "metrics" / "sca").glob("*.json"):
         assert p.stat().st_mtime_ns == stamp[p]
     assert pd.read_csv(run.root / "metrics.csv").equals(table)
+
+
+def test_the_legacy_mode_has_features_of_its_own_and_says_so(tmp_path, net):
+    run = make_run(tmp_path / "run", net, extra='metrics = ["fid", "kid"]\n')
+    assert main(["metrics", str(run.root), "--quiet"]) == 0
+    clean = pd.read_csv(run.root / "metrics.csv")
+    run.config_path.write_text(run.config_path.read_text() + 'fid_mode = "legacy_tensorflow"\n')
+    assert main(["metrics", str(run.root), "--quiet"]) == 0
+    legacy = pd.read_csv(run.root / "metrics.csv")
+    assert set(legacy["method"]) == {"clean-fid legacy_tensorflow"}
+    assert not legacy["value"].equals(clean["value"])  # other features, not the clean ones reused
+    assert len(list((run.root / "metrics" / "features").iterdir())) == 2  # one cache per mode
+
+
+def test_the_atiss_protocol_adds_its_runs_beside_the_intervals(tmp_path, net):
+    extra = 'metrics = ["fid", "kid", "sca", "ckl"]\nprotocol = "atiss"\natiss_runs = 3\nwindow = 3.1\n'
+    run = make_run(tmp_path / "run", net, extra=extra)
+    assert main(["metrics", str(run.root), "--quiet"]) == 0
+    table = pd.read_csv(run.root / "metrics.csv")
+    atiss = table[table["protocol"] == "atiss"]
+    assert set(atiss["metric"]) == {"fid", "kid", "sca"} and set(atiss["source"]) == {"other"}
+    assert set(atiss["interval"]) == {"mean ± sd over 3 runs"}
+    for r in atiss.itertuples():  # mean ± one sd
+        assert r.value - r.ci_low == pytest.approx(r.ci_high - r.value, rel=1e-4, abs=1e-6)  # CSV: 6 digits
+    evalkit = table[table["protocol"] == "evalkit"]
+    assert {"fid", "kid", "sca", "ckl"} <= set(evalkit["metric"])
+    # the fixed-window images are their own: 10 real rooms and the source's 30 at ±3.1 m
+    window = sorted((run.root / "metrics" / "topdown-window-3.1").rglob("*.png"))
+    assert len(window) == 40
 
 
 def test_subsets_and_a_chosen_metric(tmp_path, net):

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
+from html import unescape
 from pathlib import Path
 
 import pandas as pd
@@ -64,7 +66,7 @@ def test_pipeline_makes_every_stage_output(run):
     figs = sorted(p.name for p in (run.report_dir / "figures").iterdir())
     for name in ("ergo_study_sets", "paper_figure", "realism", "study_funnel", "geometry_by_source",
                  "category_frequencies",
-                 "fid_kid", "sca", "plausibility"):
+                 "distribution", "sca", "plausibility"):
         assert f"{name}.png" in figs and f"{name}.pdf" in figs
 
 
@@ -105,19 +107,49 @@ def test_headline_numbers_equal_a_recomputation_from_the_csvs(run):
     assert table.loc["retrieval", "ci80_high"] == pytest.approx(v.mean() + half, rel=1e-5)
 
 
+def _n_said(text: str, label: str) -> str | None:
+    """The n the metrics text gives a metric (by its label)."""
+    every = re.search(r"Every metric has n = (\S+) for each generated source", text)
+    if every:
+        return every.group(1)
+    said = re.search(r"Per generated source, n = ([^.]*)\.", text).group(1)
+    for part in said.split("; "):
+        n, _, labels = part.partition(" for ")
+        if re.search(rf"(?:^|, | and ){re.escape(label)}(?=,| and |$)", labels):
+            return n
+    return None
+
+
 def test_the_metrics_section_traces_every_number_to_metrics_csv(run):
-    metrics = pd.read_csv(run.root / "metrics.csv")
+    from reports import tables
+
+    metrics = pd.read_csv(run.root / "metrics.csv", keep_default_na=False, na_values=[""])
     head = json.loads((run.report_dir / "headline.json").read_text())
     assert "metrics.csv" in head["sources"]
-    for r in metrics.itertuples():
+    ours = metrics[metrics["protocol"] == "evalkit"]
+    for r in ours.itertuples():
         assert head["metrics"][r.metric][r.source] == pytest.approx(r.value, rel=1e-12, nan_ok=True)
     page = (run.report_dir / "index.html").read_text()
     assert "Distribution and plausibility" in page and "tables/metrics_by_source.csv" in page
+    section = unescape(page[page.index('<section id="metrics">'):])
+    section = section[:section.index("</section>")]
+    # the CSV keeps metrics.csv's raw numbers; the page shows them in fixed notation under label and direction
     wide = pd.read_csv(run.report_dir / "tables" / "metrics_by_source.csv").set_index("source")
-    fid = metrics[(metrics["metric"] == "fid") & (metrics["source"] == "random")].iloc[0]
-    assert wide.loc["random", "FID"].endswith(f"({fid.n})") and f"{fid.value:.3g}" in wide.loc["random", "FID"]
+    fid = ours[(ours["metric"] == "fid") & (ours["source"] == "random")].iloc[0]
+    assert wide.loc["random", "fid"] == pytest.approx(fid.value, rel=1e-5) and wide.loc["random", "fid_n"] == fid.n
+    kid = ours[(ours["metric"] == "kid") & (ours["source"] == "random")].iloc[0]
+    assert wide.loc["random", "kid"] == pytest.approx(kid.value, rel=1e-5)  # raw, not ×10³
+    assert "<th>FID ↓</th>" in section and "<th>KID ×10³ ↓</th>" in section
+    assert not re.search(r"\d[eE][+-]?\d", section)  # no e-notation in the text, captions or tables
+    # the n the text gives each metric is that of the generated sources' rows
+    text = section[section.index("<p>"):section.index("<figure>")]
+    for m, part in ours[ours["source"] != "ground-truth"].groupby("metric"):
+        lo, hi = int(part["n"].min()), int(part["n"].max())
+        want = str(lo) if lo == hi else f"{lo}–{hi}"
+        assert _n_said(text, tables.metric_info(m).label) == want, m
+    assert "FID, FID excess and KID in clean-fid's clean mode" in text
     # the text says how many sources KID cannot tell from the ground truth at this n, counted here
-    kid = metrics[(metrics["metric"] == "kid") & (metrics["source"] != "ground-truth")]
+    kid = ours[(ours["metric"] == "kid") & (ours["source"] != "ground-truth")]
     null = int(((kid["ci_low"] <= 0) & (kid["ci_high"] >= 0)).sum())
     said = f"KID interval of {null} of {len(kid)} sources holds 0"
     assert (said in page) == (null > 0)
