@@ -18,9 +18,9 @@ from evalkit.errors import EvalkitError
 from evalkit.io import read_table
 from evalkit.layout import read_layouts
 from evalkit.metrics import categories
+from evalkit.metrics.base import Z80  # two-sided 80 % normal quantile (the paper's error bars)
 from evalkit.run import GROUND_TRUTH, RunFolder
 
-Z80 = 1.2815515655446004  # two-sided 80 % normal quantile (the paper's error bars)
 ACTIVITY_COLUMNS = ("E_access", "E_book", "E_tv", "E_computer", "E_work")
 
 

@@ -25,8 +25,7 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -176,9 +175,9 @@ def row(source: str, metric: str, value: float, low: float, high: float, n: int,
             "n": int(n), "protocol": protocol, "method": method, "interval": interval}  # fmt: skip
 
 
-def mean_interval(values: Iterable[float]) -> tuple[float, float, float, int]:
+def mean_interval(values: Sequence[float] | np.ndarray) -> tuple[float, float, float, int]:
     """The mean of the finite values with its 80 % normal interval, and their count."""
-    v = np.asarray(list(values) if not isinstance(values, np.ndarray) else values, dtype=float)
+    v = np.asarray(values, dtype=float)
     v = v[~np.isnan(v)]
     n = len(v)
     if n == 0:
@@ -200,17 +199,10 @@ def wilson_interval(successes: float, n: int, z: float = Z80) -> tuple[float, fl
     return p, max(0.0, centre - half), min(1.0, centre + half)
 
 
-@dataclass
-class Seeds:
-    """A generator per metric, from the run's seed and the metric's name: a metric's numbers do not
-    depend on which other metrics ran, or in what order."""
-
-    seed: int
-    made: dict[str, int] = field(default_factory=dict)
-
-    def rng(self, name: str) -> np.random.Generator:
-        key = int(hashlib.sha256(f"{self.seed}/{name}".encode()).hexdigest()[:12], 16)
-        return np.random.default_rng(key)
+def metric_rng(seed: int, name: str) -> np.random.Generator:
+    """A generator for the metric ``name`` from the run's seed: a metric's numbers do not depend on
+    which other metrics ran, or in what order."""
+    return np.random.default_rng(int(hashlib.sha256(f"{seed}/{name}".encode()).hexdigest()[:12], 16))
 
 
 def percentile_row(values: Sequence[float]) -> tuple[float, float, float]:

@@ -87,14 +87,13 @@ class Context:
         self.run, self.options, self.sources, self.layouts = run, options, sources, layouts
         self.progress = progress
         self.inception_path = inception or options.inception
-        self.seeds = base.Seeds(options.seed)
         self.folder = run.root / "metrics"
         self.written = 0  # new top-down images
         self.embedded = 0  # new Inception features
         self._images: dict[tuple, tuple[np.ndarray, list[str]]] = {}
         self._net = None
         self._cache = None
-        self._resampled: Any = ...  # the training split, read on first use
+        self._train: Any = ...  # the training split, read on first use
         self._plausibility: pd.DataFrame | None = None
         self._memo: dict[str, Any] = {}
         self.times: dict[str, float] = {}
@@ -107,7 +106,7 @@ class Context:
 
     def rng(self, name: str) -> np.random.Generator:
         """A generator of its own for ``name`` (a metric's name), from the run's seed."""
-        return self.seeds.rng(name)
+        return base.metric_rng(self.options.seed, name)
 
     @staticmethod
     def groups(layouts: Sequence[Layout]) -> list[str]:
@@ -184,7 +183,7 @@ class Context:
         if key in self._images:
             return self._images[key]
         size = self.options.image_size
-        index = topdown.draw_indices(layouts, size, window=window) if window else topdown.draw_indices(layouts, size)
+        index = topdown.draw_indices(layouts, size, window=window)
         sub = folder or ("topdown" if window is None else f"topdown-window-{window:g}")
         for lay, img in zip(layouts, index, strict=True):
             path = self.image_path(f"{sub}/{source}", lay)
@@ -248,8 +247,9 @@ class Context:
 
     def features(self, source: str, layouts: Sequence[Layout], *, window: float | None = None) -> np.ndarray:
         """Inception features ``(n, 2048)`` of the layouts' images (computed where not cached)."""
-        index, hashes = self.draw(source, layouts, window=window)
-        if self._cache is None or self._cache.missing(hashes):
+        hashes = self.draw(source, layouts, window=window)[1]
+        self.net  # noqa: B018  (loads the network and its feature cache on first use)
+        if self._cache.missing(hashes):
             self.embed([(source, layouts, window)])
         return self._cache.get(hashes)
 
@@ -264,12 +264,12 @@ class Context:
     def training(self, n: int) -> list[Layout] | None:
         """``n`` training-split layouts: a seeded subset (a smaller request a subset of a larger
         one), in the split's order; the split is read once."""
-        if self._resampled is ...:
-            self._resampled = training_split(self.run)
-        if self._resampled is None or n <= 0:
-            return None if self._resampled is None else []
-        order = np.random.default_rng(self.options.seed).permutation(len(self._resampled))[:n]
-        return [self._resampled[i] for i in sorted(order)]
+        if self._train is ...:
+            self._train = training_split(self.run)
+        if self._train is None or n <= 0:
+            return None if self._train is None else []
+        order = np.random.default_rng(self.options.seed).permutation(len(self._train))[:n]
+        return [self._train[i] for i in sorted(order)]
 
     # --------------------------------------------------------------------------------- plausibility
 

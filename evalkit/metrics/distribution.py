@@ -36,8 +36,6 @@ from collections.abc import Sequence
 import numpy as np
 import scipy.linalg
 
-Z80 = 1.2815515655446004
-
 
 def feature_stats(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Mean (d,) and covariance (d, d) of features ``x : (n, d)``."""

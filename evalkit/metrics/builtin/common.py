@@ -65,9 +65,7 @@ def atiss_runs(ctx: Context) -> dict[str, dict]:
 
     def compute():
         w = ctx.window()
-        real_lays = ctx.atiss_real()
-        real = ctx.features(GROUND_TRUTH if real_lays is ctx.layouts[GROUND_TRUTH] else RESAMPLED, real_lays,
-                            window=w)  # fmt: skip
+        real = ctx.features(GROUND_TRUTH, ctx.atiss_real(), window=w)
         out = {}
         for s in ctx.generated():
             synth = ctx.features(s, ctx.image_layouts(s), window=w)
